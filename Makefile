@@ -1,0 +1,44 @@
+# StereoUrban: `make stages` builds the sample dataset, `make test` runs the tests,
+# `make bench` writes benchmarks/report.json.
+SHELL := /bin/bash
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+MANIFEST ?= manifests/sample.csv
+WORKSPACE ?= data/sample
+CONFIG ?= pipelines/sample.toml
+SAMPLE_DIR ?= data/sample-source
+JOBS ?= 2
+
+.PHONY: install stages sample test bench clean lock
+
+$(STAMP): pyproject.toml requirements.lock
+	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -c requirements.lock -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+# The embedded sample: synthetic VR180 clips with ground truth, rendered once (cached).
+sample: $(STAMP)
+	$(BIN)/stereourban sample --out $(SAMPLE_DIR) --manifest manifests/sample.csv --jobs $(JOBS)
+
+stages: $(STAMP)
+	@if [ "$(MANIFEST)" = "manifests/sample.csv" ]; then $(MAKE) --no-print-directory sample; fi
+	$(BIN)/stereourban run --manifest $(MANIFEST) --workspace $(WORKSPACE) --config $(CONFIG) --jobs $(JOBS)
+	$(BIN)/stereourban inspect --workspace $(WORKSPACE)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q tests
+
+bench: $(STAMP)
+	$(BIN)/python -m benchmarks.run --out benchmarks/report.json
+
+# Re-pin the whole dependency tree from the current environment.
+lock: $(STAMP)
+	$(BIN)/python -m pip freeze --exclude-editable | grep -v '^-e' > requirements.lock
+
+clean:
+	rm -rf $(VENV) data build *.egg-info

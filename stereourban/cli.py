@@ -1,0 +1,188 @@
+"""The ``stereourban`` command: a thin layer that parses options, calls the library and sets
+the exit status (0: every item done or deliberately filtered; 1: some item failed, after all
+others ran; 2: bad usage, config or manifest, before anything is written)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from . import __version__
+from .config import ConfigError, PipelineConfig, dump_config, load_config
+from .manifest import ManifestError, Source, load_manifest, write_manifest
+from .workspace import Workspace, atomic_write_text
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,
+                  help="StereoUrban: Internet VR180 walking videos -> a metric stereo navigation dataset.")
+
+ManifestOpt = typer.Option(..., "--manifest", "-m", help="Source list (CSV or JSONL; see README).")
+WorkspaceOpt = typer.Option(..., "--workspace", "-w", help="Output folder; re-runs skip finished work.")
+ConfigOpt = typer.Option(None, "--config", "-c", help="Pipeline TOML (default: built-in defaults).")
+JobsOpt = typer.Option(None, "--jobs", "-j", help="Worker processes (default: executor.jobs of the config).")
+ForceOpt = typer.Option(False, "--force", help="Redo finished items.")
+ExecutorOpt = typer.Option("local", "--executor", help="local (ray arrives with the scale-out work).")
+QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bars.")
+
+
+def _fail(msg: str, code: int = 2) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(code)
+
+
+def _prepare(manifest: Path, workspace: Path, config: Optional[Path], executor: str,
+             quiet: bool) -> tuple[list[Source], Workspace, PipelineConfig]:
+    """Validate everything before writing anything."""
+    if executor != "local":
+        _fail(f"--executor {executor!r} is not available in this version; use 'local'")
+    try:
+        cfg = load_config(config)
+        sources = load_manifest(manifest)
+    except (ConfigError, ManifestError) as e:
+        _fail(str(e))
+    if quiet:
+        cfg.executor.progress = False
+    ws = Workspace(workspace)
+    ws.clean_temporaries()
+    atomic_write_text(ws.config_path, dump_config(cfg))  # the resolved config, next to the outputs
+    write_manifest(ws.root / "manifest.csv", sources)  # what inspect lists as pending
+    return sources, ws, cfg
+
+
+def _run_stages(names: list[str], manifest: Path, workspace: Path, config: Optional[Path], jobs: Optional[int],
+                force: bool, executor: str, quiet: bool) -> None:
+    from .executor import StageContext, run_stage
+    from .stages import get_stage
+
+    sources, ws, cfg = _prepare(manifest, workspace, config, executor, quiet)
+    ctx = StageContext(ws, cfg, force)
+    failed = 0
+    for name in names:
+        summary = run_stage(get_stage(name), sources, ctx, jobs=jobs or cfg.executor.jobs,
+                            progress=cfg.executor.progress)
+        typer.echo(summary.line(), err=True)
+        for item, reason in summary.failures:
+            typer.echo(f"  failed {item}: {reason}", err=True)
+        failed += summary.failed
+    if failed:
+        typer.echo(f"{failed} item(s) failed; see `stereourban inspect --workspace {workspace}` "
+                   f"and {ws.root / 'logs'}", err=True)
+        raise typer.Exit(1)
+
+
+def _stage_command(name: str, help_text: str) -> None:
+    def command(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config: Optional[Path] = ConfigOpt,
+                jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: str = ExecutorOpt,
+                quiet: bool = QuietOpt) -> None:
+        _run_stages([name], manifest, workspace, config, jobs, force, executor, quiet)
+
+    command.__doc__ = help_text
+    app.command(name)(command)
+
+
+def _register() -> None:
+    from .stages import all_stages
+
+    for stage in all_stages():
+        _stage_command(stage.name, stage.help)
+
+
+@app.command("run")
+def run_all(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config: Optional[Path] = ConfigOpt,
+            jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: str = ExecutorOpt,
+            quiet: bool = QuietOpt) -> None:
+    """Every stage, in order."""
+    from .stages import all_stages
+
+    _run_stages([s.name for s in all_stages()], manifest, workspace, config, jobs, force, executor, quiet)
+
+
+@app.command("inspect")
+def inspect_cmd(workspace: Path = WorkspaceOpt,
+                as_json: bool = typer.Option(False, "--json", help="One JSON object on stdout.")) -> None:
+    """Per video and clip: each stage's status, reason and key figures."""
+    from .inspect import print_report, workspace_report
+    from .stages import all_stages
+
+    if not workspace.is_dir():
+        _fail(f"workspace {workspace} does not exist")
+    names = [s.name for s in all_stages()]
+    report = workspace_report(Workspace(workspace), names)
+    if as_json:
+        typer.echo(json.dumps(report, indent=2, default=str))
+    else:
+        print_report(report, names)
+
+
+def _eye_size(text: str) -> tuple[int, int]:
+    try:
+        if "x" in text:
+            w, h = (int(v) for v in text.lower().split("x"))
+        else:
+            w = h = int(text)
+    except ValueError:
+        _fail(f"--eye-size must be N or WxH, got {text!r}")
+    return w, h
+
+
+@app.command("synth")
+def synth_cmd(out_dir: Path = typer.Argument(..., help="Folder for NAME.mp4 and NAME.gt/"),
+              preset: str = typer.Option("walk", help="walk, crowd, stand or straight"),
+              name: Optional[str] = typer.Option(None, help="File name (default: the preset)"),
+              seconds: float = typer.Option(10.0), fps: float = typer.Option(30.0),
+              eye_size: str = typer.Option("960", help="Per-eye size: N (square) or WxH, e.g. 960x1080 for 16:9"),
+              seed: int = typer.Option(0), layout: str = typer.Option("sbs", help="sbs, rl, tb, mono, dup"),
+              baseline: float = typer.Option(0.063, help="Stereo baseline, metres"),
+              misalignment: str = typer.Option("0.25,-0.35,0.2", help="Right-eye rotation X,Y,Z in degrees"),
+              pedestrians: int = typer.Option(-1, help="-1: the preset's number"),
+              jobs: int = typer.Option(2, "--jobs", "-j"), quiet: bool = QuietOpt) -> None:
+    """Render a synthetic VR180 walking video with exact ground truth."""
+    from .synth.video import SynthConfig, render_video
+
+    w, h = _eye_size(eye_size)
+    try:
+        mis = [float(v) for v in misalignment.split(",")]
+    except ValueError:
+        _fail(f"--misalignment must be three comma-separated degrees, got {misalignment!r}")
+    cfg = SynthConfig(preset=preset, seconds=seconds, fps=fps, eye_width=w, eye_height=h, seed=seed, layout=layout,
+                      baseline_m=baseline, misalignment_deg=mis, pedestrians=pedestrians)
+    try:
+        cfg.validate()
+    except ConfigError as e:
+        _fail(str(e))
+    path = render_video(cfg, out_dir, name or preset, jobs=jobs, progress=not quiet)
+    typer.echo(str(path))
+
+
+@app.command("sample")
+def sample_cmd(out: Path = typer.Option(Path("data/sample-source"), help="Folder for the rendered videos"),
+               manifest: Path = typer.Option(Path("manifests/sample.csv"), help="Manifest to write"),
+               jobs: int = typer.Option(2, "--jobs", "-j"), quiet: bool = QuietOpt) -> None:
+    """Render the embedded sample set once (cached) and write its manifest."""
+    from .synth.sample import build_sample
+
+    sources = build_sample(out, manifest, jobs=jobs, progress=not quiet)
+    typer.echo(f"{len(sources)} sample videos in {out}; manifest {manifest}")
+
+
+@app.command("version")
+def version_cmd() -> None:
+    """Print the version."""
+    typer.echo(__version__)
+
+
+_register()
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:
+        typer.echo("interrupted: finished items are kept; re-run to continue", err=True)
+        sys.exit(130)
+
+
+__all__ = ["app", "main", "write_manifest"]

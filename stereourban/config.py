@@ -1,0 +1,130 @@
+"""Typed pipeline configuration: dataclasses loaded from TOML and saved next to outputs.
+
+A pipeline file (``pipelines/*.toml``) has one table per stage. Every key is checked:
+an unknown key or a value of the wrong type is an error naming the key, never ignored.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+
+class ConfigError(ValueError):
+    """A pipeline config that cannot be used; the message names the file and key."""
+
+
+@dataclass
+class ExecutorConfig:
+    """How per-item stage work is run."""
+
+    jobs: int = 1  # worker processes; 1 runs in-process
+    progress: bool = True  # progress bars on stderr
+
+
+@dataclass
+class DownloadConfig:
+    """yt-dlp options for fetching sources (used as a library, never as a shell command)."""
+
+    max_height: int = 2160  # resolution cap for the video stream
+    audio: bool = False  # video only unless asked: the pipeline never uses sound
+    player_clients: list[str] = field(default_factory=lambda: ["android_vr"])  # YouTube: stereo VR180 formats
+    format: str = ""  # a full yt-dlp format spec overrides the default selection
+    rate_limit: str = ""  # e.g. "5M" (bytes/s); empty = unlimited
+    cookies_file: str = ""
+    proxy: str = ""
+    retries: int = 3  # attempts for transient errors (network, 5xx)
+    backoff_s: float = 2.0  # first retry delay, doubled each time
+    socket_timeout_s: float = 30.0
+    link_local: bool = True  # hard-link local files when possible, else copy; never move
+
+
+@dataclass
+class ProbeConfig:
+    """Layout detection and the stereo content check."""
+
+    check_frames: int = 4  # frames sampled across the file for the content check
+    min_eye_px: int = 256  # smaller eyes are refused
+    identical_max_diff: float = 1.0  # mean |L-R| (8-bit) under this: the halves are one picture twice
+    min_match_ratio: float = 0.15  # fraction of left features matched in the right half with a stereo-like shift
+
+
+@dataclass
+class PipelineConfig:
+    """All stages' settings. ``name`` is informational (shown by inspect)."""
+
+    name: str = "default"
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+    download: DownloadConfig = field(default_factory=DownloadConfig)
+    probe: ProbeConfig = field(default_factory=ProbeConfig)
+
+
+def _type_ok(value: Any, tp: Any) -> bool:
+    origin = typing.get_origin(tp)
+    if tp is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if tp is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if origin is list:
+        (inner,) = typing.get_args(tp)
+        return isinstance(value, list) and all(_type_ok(v, inner) for v in value)
+    if origin in (typing.Union, types.UnionType):
+        return any(_type_ok(value, a) for a in typing.get_args(tp))
+    if tp is type(None):
+        return value is None
+    return isinstance(value, tp)
+
+
+def from_dict(cls: type, data: dict[str, Any], where: str, prefix: str = "") -> Any:
+    """Build dataclass ``cls`` from ``data``, rejecting unknown keys and wrong types."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: '{prefix.rstrip('.') or '<root>'}' must be a table")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        if key not in fields:
+            close = difflib.get_close_matches(key, list(fields), n=1)
+            hint = f" (did you mean '{prefix}{close[0]}'?)" if close else ""
+            raise ConfigError(f"{where}: unknown config key '{prefix}{key}'{hint}")
+        tp = hints[key]
+        if dataclasses.is_dataclass(tp):
+            kwargs[key] = from_dict(tp, value, where, f"{prefix}{key}.")
+        elif not _type_ok(value, tp):
+            name = getattr(tp, "__name__", str(tp))
+            raise ConfigError(f"{where}: '{prefix}{key}' must be {name}, got {value!r}")
+        else:
+            kwargs[key] = float(value) if tp is float else value
+    return cls(**kwargs)
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def load_config(path: str | Path | None) -> PipelineConfig:
+    """Load a pipeline TOML; ``None`` gives the defaults."""
+    if path is None:
+        return PipelineConfig()
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read config: {e.strerror}") from None
+    return from_dict(PipelineConfig, raw, str(path))
+
+
+def dump_config(cfg: Any) -> str:
+    return tomli_w.dumps(to_dict(cfg))

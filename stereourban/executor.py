@@ -1,0 +1,178 @@
+"""Run one stage over many items: skip finished work, isolate failures, record the ledger.
+
+A stage is a plain function ``run(task, ctx) -> Outcome`` (see ``stages/``). The executor
+decides which tasks still need doing, runs them in-process (``jobs=1``) or in a process pool,
+and writes each result to the ledger from this (the driver) process only. One item's
+exception never stops the others; a worker process that dies is recorded against its item.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from tqdm import tqdm
+
+from .config import PipelineConfig
+from .ledger import DONE, FAILED, FILTERED, FINAL, Entry, Ledger
+from .manifest import Source
+from .workspace import Workspace, atomic_write_text
+
+
+@dataclass(frozen=True)
+class Task:
+    """One unit of stage work. ``args`` holds small, picklable values only (paths, ids)."""
+
+    item: str
+    video_id: str
+    kind: str = "video"  # 'video' or 'clip'
+    args: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Outcome:
+    """What a stage function returns for one task. ``children`` are per-clip outcomes
+    (item, status, reason, figures) recorded as their own ledger rows."""
+
+    status: str = DONE
+    reason: str = ""
+    figures: dict[str, Any] = field(default_factory=dict)
+    children: list[tuple[str, str, str, dict[str, Any]]] = field(default_factory=list)
+
+
+class Filtered(Exception):
+    """Raised by a stage to drop an item deliberately (refused input, filtered clip)."""
+
+    def __init__(self, reason: str, figures: dict[str, Any] | None = None):
+        super().__init__(reason)
+        self.reason = reason
+        self.figures = figures or {}
+
+
+class ItemFailed(Exception):
+    """Raised by a stage for an expected failure with a clear reason (no traceback needed)."""
+
+    def __init__(self, reason: str, figures: dict[str, Any] | None = None):
+        super().__init__(reason)
+        self.reason = reason
+        self.figures = figures or {}
+
+
+@dataclass(frozen=True)
+class StageContext:
+    workspace: Workspace
+    config: PipelineConfig
+    force: bool = False
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A stage: which tasks it has, how to run one, and whether a task's outputs exist."""
+
+    name: str
+    kind: str  # kind of item: 'video' or 'clip'
+    tasks: Callable[[list[Source], Workspace, Ledger], list[Task]]
+    run: Callable[[Task, StageContext], Outcome]
+    complete: Callable[[Task, Workspace, Entry], bool]
+    help: str = ""
+
+
+@dataclass
+class StageSummary:
+    stage: str
+    done: int = 0
+    filtered: int = 0
+    failed: int = 0
+    skipped: int = 0
+    failures: list[tuple[str, str]] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.failed == 0
+
+    def line(self) -> str:
+        return (f"{self.stage}: {self.done} done, {self.filtered} filtered, {self.failed} failed, "
+                f"{self.skipped} skipped (already finished)")
+
+
+@dataclass
+class _Result:
+    task: Task
+    outcome: Outcome
+    started: float
+    seconds: float
+    trace: str = ""
+
+
+def _execute(stage: Stage, task: Task, ctx: StageContext) -> _Result:
+    """Run one task, turning every exception into a recorded outcome (worker side)."""
+    t0 = time.time()
+    trace = ""
+    try:
+        outcome = stage.run(task, ctx)
+    except Filtered as e:
+        outcome = Outcome(FILTERED, e.reason, e.figures)
+    except ItemFailed as e:
+        outcome = Outcome(FAILED, e.reason, e.figures)
+    except Exception as e:  # noqa: BLE001 - isolate the item, keep the reason and traceback
+        outcome = Outcome(FAILED, f"{type(e).__name__}: {e}")
+        trace = traceback.format_exc()
+    return _Result(task, outcome, t0, time.time() - t0, trace)
+
+
+def run_stage(stage: Stage, sources: list[Source], ctx: StageContext, *, jobs: int = 1,
+              progress: bool = True) -> StageSummary:
+    """Run ``stage`` over every task that is not finished yet (all of them with ``ctx.force``)."""
+    ws = ctx.workspace
+    summary = StageSummary(stage.name)
+    with Ledger(ws.ledger_path) as ledger:
+        todo = []
+        for task in stage.tasks(sources, ws, ledger):
+            entry = ledger.get(stage.name, task.item)
+            if not ctx.force and entry and entry.status in FINAL and stage.complete(task, ws, entry):
+                summary.skipped += 1
+            else:
+                todo.append(task)
+        bar = tqdm(total=len(todo), desc=stage.name, unit=stage.kind, disable=not progress or not todo,
+                   file=sys.stderr, dynamic_ncols=True)
+
+        def record(res: _Result) -> None:
+            o, t = res.outcome, res.task
+            ledger.record(stage.name, t.item, t.video_id, t.kind, o.status, o.reason, o.figures,
+                          res.started, res.seconds)
+            for item, status, reason, figures in o.children:
+                ledger.record(stage.name, item, t.video_id, "clip", status, reason, figures, res.started, 0.0)
+            if res.trace:
+                atomic_write_text(ws.log_path(stage.name, t.item), res.trace)
+            if o.status == DONE:
+                summary.done += 1
+            elif o.status == FILTERED:
+                summary.filtered += 1
+            else:
+                summary.failed += 1
+                summary.failures.append((t.item, o.reason))
+            bar.update(1)
+            bar.set_postfix(done=summary.done, filtered=summary.filtered, failed=summary.failed, refresh=False)
+
+        if jobs <= 1 or len(todo) <= 1:
+            for task in todo:
+                record(_execute(stage, task, ctx))
+        else:
+            # spawn, not fork: workers may load torch/OpenCV thread pools
+            with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+                futures = {pool.submit(_execute, stage, t, ctx): t for t in todo}
+                for fut in cf.as_completed(futures):
+                    task = futures[fut]
+                    try:
+                        res = fut.result()
+                    except Exception as e:  # the worker process died (killed, out of memory, crash)
+                        res = _Result(task, Outcome(FAILED, f"worker process died: {type(e).__name__}: {e}"),
+                                      time.time(), 0.0)
+                    record(res)
+        bar.close()
+    return summary

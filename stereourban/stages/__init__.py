@@ -1,0 +1,18 @@
+"""The pipeline's stages, in order. Each module owns one stage and exposes ``STAGE``."""
+
+from __future__ import annotations
+
+from ..executor import Stage
+
+
+def all_stages() -> list[Stage]:
+    from . import download, probe
+
+    return [download.STAGE, probe.STAGE]
+
+
+def get_stage(name: str) -> Stage:
+    for s in all_stages():
+        if s.name == name:
+            return s
+    raise KeyError(f"unknown stage {name!r}")

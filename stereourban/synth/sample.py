@@ -1,0 +1,43 @@
+"""The embedded sample set that ``make stages`` builds: a few synthetic VR180 videos with
+ground truth, and ``manifests/sample.csv`` pointing at them. Rendered once: a video whose
+ground truth records the same config is not rendered again."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+from ..manifest import Source, write_manifest
+from .video import SynthConfig, load_rig, render_video
+
+# video_id -> config. Square eyes and YouTube's 16:9 layout (non-square eyes) are both here,
+# with a standing clip the filter must drop and a mono upload probe must refuse.
+SAMPLE: dict[str, SynthConfig] = {
+    "walk-01": SynthConfig(preset="walk", seconds=12.0, seed=1),
+    "crowd-01": SynthConfig(preset="crowd", seconds=12.0, seed=2, eye_width=960, eye_height=1080),
+    "stand-01": SynthConfig(preset="stand", seconds=8.0, seed=3),
+    "mono-01": SynthConfig(preset="walk", seconds=2.0, seed=4, eye_width=480, eye_height=480, layout="dup"),
+}
+CAPTIONS = {
+    "walk-01": "Walking down Main Street and turning right at the crossing, VR180 3D",
+    "crowd-01": "Busy afternoon walk through the shopping street, VR180",
+    "stand-01": "Standing at the corner looking around, VR180",
+    "mono-01": "Street walk (2D upload)",
+}
+
+
+def build_sample(out_dir: str | Path, manifest: str | Path, jobs: int = 2, progress: bool = True) -> list[Source]:
+    out_dir, manifest = Path(out_dir), Path(manifest)
+    sources = []
+    for vid, cfg in SAMPLE.items():
+        mp4, gt = out_dir / f"{vid}.mp4", out_dir / f"{vid}.gt"
+        cached = mp4.is_file() and (gt / "rig.json").is_file() and load_rig(gt)["config"] == dataclasses.asdict(cfg)
+        if not cached:
+            render_video(cfg, out_dir, vid, jobs=jobs, progress=progress)
+        rel = os.path.relpath(mp4.resolve(), manifest.resolve().parent)
+        sources.append(Source(video_id=vid, url=rel, title=f"Synthetic {cfg.preset} ({vid})", caption=CAPTIONS[vid],
+                              city="Synthville", license="CC-BY-4.0 (StereoUrban synthetic)",
+                              baseline_m=cfg.baseline_m))
+    write_manifest(manifest, sources)
+    return sources

@@ -1,0 +1,194 @@
+"""A metric street scene: ground with road, sidewalks and markings, facades with windows and
+shop fronts, a side street, parked cars, poles, planters, and walking pedestrians.
+
+World frame: x east, y north, z up (gravity), metres. The main street runs north along +y
+between facades at x = -8 and x = +8; a side street branches east at y = ``side_y``. Every
+solid is an axis-aligned box, so ray casting is a slab test; pedestrians are boxes that move.
+Everything is generated from a seed, so a scene can be rebuilt exactly from its config.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import textures as tx
+
+STREET_HALF = 8.0  # facade to street centre, main street
+ROAD_HALF = 4.0  # kerb to centre
+SIDE_HALF = 5.0  # side street: facade to centre
+SIDE_ROAD_HALF = 3.0
+
+
+@dataclass
+class Box:
+    lo: np.ndarray  # (3,)
+    hi: np.ndarray  # (3,)
+    side: str  # material of vertical faces
+    top: str  # material of the top face
+    facade: bool = False  # draw windows and shop fronts on vertical faces
+    shop: str = ""  # poster material of the shop windows (facades)
+    offset: float = 0.0  # texture offset (m) so repeated materials do not line up
+
+
+@dataclass
+class Pedestrian:
+    """Walks along ``direction`` (unit, in x or y) from ``start`` at ``speed``, wrapping within
+    ``span`` metres, as three boxes: legs, torso, head."""
+
+    start: np.ndarray
+    direction: np.ndarray
+    speed: float
+    span: float
+    height: float
+    shirt: str
+    trousers: str
+    phase: float
+
+    def boxes(self, t: float) -> list[Box]:
+        s = (self.speed * t + self.phase) % self.span
+        c = self.start + self.direction * s
+        along_x = abs(self.direction[0]) > 0.5
+        h = self.height
+        bob = 0.03 * abs(np.sin(np.pi * 1.8 * t + self.phase))
+
+        def box(hw_along: float, hw_across: float, z0: float, z1: float, mat: str) -> Box:
+            half = np.array([hw_along, hw_across, 0]) if along_x else np.array([hw_across, hw_along, 0])
+            lo = np.array([c[0] - half[0], c[1] - half[1], z0])
+            hi = np.array([c[0] + half[0], c[1] + half[1], z1])
+            return Box(lo, hi, mat, mat, offset=self.phase)
+
+        return [box(0.12, 0.17, 0.0, 0.48 * h + bob, self.trousers),
+                box(0.14, 0.23, 0.48 * h + bob, 0.86 * h + bob, self.shirt),
+                box(0.1, 0.1, 0.87 * h + bob, h + bob, "skin")]
+
+
+@dataclass
+class GroundZone:
+    """Axis-aligned ground rectangle with its own material (later zones win)."""
+
+    lo: tuple[float, float]
+    hi: tuple[float, float]
+    material: str
+
+
+@dataclass
+class Scene:
+    boxes: list[Box]
+    pedestrians: list[Pedestrian]
+    zones: list[GroundZone]
+    side_y: float
+    sun: np.ndarray = field(default_factory=lambda: _unit([0.45, -0.35, 0.82]))
+
+    def boxes_at(self, t: float) -> list[Box]:
+        return self.boxes + [b for p in self.pedestrians for b in p.boxes(t)]
+
+
+def _unit(v: list[float]) -> np.ndarray:
+    v = np.asarray(v, float)
+    return v / np.linalg.norm(v)
+
+
+def _buildings_along(rng: np.random.Generator, axis: int, a0: float, a1: float, face: float,
+                     depth: float) -> list[Box]:
+    """Buildings whose street face lies at ``face`` on the other axis, from a0 to a1 along ``axis``;
+    ``depth`` is signed (away from the street)."""
+    out = []
+    a = a0
+    while a < a1:
+        length = float(rng.uniform(7, 18))
+        b = min(a + length, a1)
+        setback = float(rng.uniform(-0.25, 0.4))
+        f0 = face + np.sign(depth) * setback
+        f1 = face + depth
+        lo, hi = np.zeros(3), np.zeros(3)
+        lo[axis], hi[axis] = a, b
+        other = 1 - axis
+        lo[other], hi[other] = min(f0, f1), max(f0, f1)
+        hi[2] = float(rng.uniform(8, 24))
+        out.append(Box(lo, hi, str(rng.choice(tx.FACADES)), "concrete", facade=True,
+                       shop=str(rng.choice(tx.POSTERS)), offset=float(rng.uniform(0, 50))))
+        a = b
+    return out
+
+
+def build_scene(seed: int, side_y: float, length: float, side_length: float, pedestrians: int,
+                walker_x: float) -> Scene:
+    """Build the street. ``length``: main street extent north of y=0; ``side_length``: side street
+    extent east of the main street; ``walker_x``: the walker's line (pedestrians keep clear)."""
+    rng = np.random.default_rng(seed)
+    y0, y1 = -40.0, length
+    sx1 = STREET_HALF + side_length
+    boxes: list[Box] = []
+    # main street facades (west side continuous, east side with the side street gap)
+    boxes += _buildings_along(rng, 1, y0, y1, -STREET_HALF, -14.0)
+    boxes += _buildings_along(rng, 1, y0, side_y - SIDE_HALF, STREET_HALF, 14.0)
+    boxes += _buildings_along(rng, 1, side_y + SIDE_HALF, y1, STREET_HALF, 14.0)
+    # side street facades (south and north), starting behind the corner blocks
+    boxes += _buildings_along(rng, 0, STREET_HALF + 14.0, sx1, side_y - SIDE_HALF, -14.0)
+    boxes += _buildings_along(rng, 0, STREET_HALF + 14.0, sx1, side_y + SIDE_HALF, 14.0)
+    # closing buildings at the far ends
+    boxes.append(Box(np.array([-40.0, y1, 0]), np.array([40.0, y1 + 15, 30]), "stone", "concrete", True, "poster_d", 3.0))
+    boxes.append(Box(np.array([-40.0, y0 - 15, 0]), np.array([40.0, y0, 30]), "plaster", "concrete", True, "poster_a", 9.0))
+    boxes.append(Box(np.array([sx1, side_y - 30, 0]), np.array([sx1 + 15, side_y + 30, 26]), "brick_yellow", "concrete", True, "poster_c", 5.0))
+
+    # parked cars along the kerbs (body + cabin)
+    def car(x: float, y: float, along_y: bool) -> list[Box]:
+        L, W = rng.uniform(3.9, 4.6), rng.uniform(1.7, 1.9)
+        hx, hy = (W / 2, L / 2) if along_y else (L / 2, W / 2)
+        paint = str(rng.choice(tx.PAINTS))
+        body = Box(np.array([x - hx, y - hy, 0.18]), np.array([x + hx, y + hy, 0.95]), paint, paint, offset=float(rng.uniform(0, 9)))
+        cx, cy = (hx * 0.85, hy * 0.5) if along_y else (hx * 0.5, hy * 0.85)
+        cabin = Box(np.array([x - cx, y - cy, 0.95]), np.array([x + cx, y + cy, 1.45]), "glass", paint)
+        return [body, cabin]
+
+    for y in np.arange(y0 + 6, y1 - 6, 11.0):
+        if abs(y - side_y) > SIDE_HALF + 4:
+            boxes += car(-ROAD_HALF + 1.1, float(y + rng.uniform(-2, 2)), True)
+        if rng.random() < 0.6 and abs(y - side_y) > SIDE_HALF + 4:
+            boxes += car(ROAD_HALF - 1.1, float(y + rng.uniform(-2, 2)), True)
+    for x in np.arange(STREET_HALF + 8, sx1 - 6, 12.0):
+        boxes += car(float(x + rng.uniform(-2, 2)), side_y + SIDE_ROAD_HALF - 1.0, False)
+
+    # street furniture on the sidewalks: poles, planters, bins
+    for y in np.arange(y0 + 3, y1, 9.0):
+        for x in (-ROAD_HALF - 0.5, ROAD_HALF + 0.5):
+            if abs(y - side_y) > SIDE_HALF + 1:
+                boxes.append(Box(np.array([x - 0.07, y - 0.07, 0]), np.array([x + 0.07, y + 0.07, 4.5]), "metal", "metal"))
+        if rng.random() < 0.5:
+            x = -STREET_HALF + 0.9
+            boxes.append(Box(np.array([x - 0.5, y + 2 - 0.5, 0]), np.array([x + 0.5, y + 2 + 0.5, 0.6]), "wood", "grass"))
+    for x in np.arange(STREET_HALF + 4, sx1, 10.0):
+        yy = side_y - SIDE_ROAD_HALF - 0.4
+        boxes.append(Box(np.array([x - 0.07, yy - 0.07, 0]), np.array([x + 0.07, yy + 0.07, 4.5]), "metal", "metal"))
+
+    # ground: sidewalks everywhere, asphalt roads, markings
+    zones = [
+        GroundZone((-200, -200), (400, 400), "paving"),
+        GroundZone((-ROAD_HALF, y0 - 20), (ROAD_HALF, y1 + 20), "asphalt"),
+        GroundZone((0, side_y - SIDE_ROAD_HALF), (sx1 + 20, side_y + SIDE_ROAD_HALF), "asphalt"),
+    ]
+
+    peds = []
+    for i in range(pedestrians):
+        r = rng.random()
+        if r < 0.55:  # along the main street sidewalks, both directions
+            x = float(rng.choice([-7.0, -5.2, walker_x - 1.0, walker_x + 1.3]))
+            d = np.array([0.0, 1.0 if rng.random() < 0.5 else -1.0, 0])
+            start = np.array([x, y0 + 10 if d[1] > 0 else y1 - 10, 0])
+            span = (y1 - y0) - 20
+        elif r < 0.8:  # along the side street
+            y = float(rng.choice([side_y - SIDE_HALF + 0.6, side_y + SIDE_HALF - 0.8, side_y + 1.0]))
+            d = np.array([1.0 if rng.random() < 0.5 else -1.0, 0.0, 0])
+            start = np.array([STREET_HALF + 2 if d[0] > 0 else sx1 - 5, y, 0])
+            span = side_length - 8
+        else:  # crossing the main street
+            y = float(rng.uniform(y0 + 10, y1 - 10))
+            d = np.array([1.0 if rng.random() < 0.5 else -1.0, 0.0, 0])
+            start = np.array([-STREET_HALF + 1.0 if d[0] > 0 else ROAD_HALF + 0.2, y, 0])
+            span = STREET_HALF + ROAD_HALF - 1.2
+        peds.append(Pedestrian(start, d, float(rng.uniform(0.9, 1.6)), float(span), float(rng.uniform(1.55, 1.9)),
+                               str(rng.choice(tx.CLOTHES)), str(rng.choice(["metal", "cloth_a", "wood"])),
+                               float(rng.uniform(0, span))))
+    return Scene(boxes, peds, zones, side_y)

@@ -1,0 +1,237 @@
+"""Render a synthetic VR180 walking video with exact ground truth.
+
+Output, for ``name`` in ``out_dir``::
+
+    <name>.mp4            H.264, side-by-side half-equirect eyes (or tb / rl / mono / dup),
+                          st3d + sv3d spherical metadata like Google's injector writes
+    <name>.gt/left.tum    left-eye camera-to-world poses, source clock (frame / fps)
+    <name>.gt/right.tum   right-eye poses (baseline and lens misalignment applied)
+    <name>.gt/rig.json    baseline, misalignment, fps, sizes, path length, the config
+    <name>.gt/depth/NNNNNN.npz   range (metres along each ray, inf = sky) of both eyes, some frames
+
+Frames are rendered in a process pool (2 workers on 2 cores) and encoded in order here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ..config import ConfigError, from_dict
+from ..geometry.camera import Equirect
+from ..geometry.poses import make_pose, rot_xyz_deg, write_tum
+from ..workspace import atomic_dir, atomic_write_json
+from .path import PathPlan, camera_poses, path_length_m
+from .render import Renderer
+from .scene import Scene, build_scene
+
+LAYOUTS = ("sbs", "rl", "tb", "mono", "dup")
+PRESETS = ("walk", "crowd", "stand", "straight")
+
+
+@dataclass
+class SynthConfig:
+    """Everything that decides a synthetic video; the same config renders the same file."""
+
+    preset: str = "walk"  # walk (straight + right turn), crowd, stand (looking around), straight
+    seconds: float = 10.0
+    fps: float = 30.0
+    eye_width: int = 960
+    eye_height: int = 960
+    layout: str = "sbs"  # sbs, rl, tb; mono (one eye) and dup (left eye twice) for refusal tests
+    baseline_m: float = 0.063
+    misalignment_deg: list[float] = field(default_factory=lambda: [0.25, -0.35, 0.2])  # right eye, XYZ Euler
+    seed: int = 0
+    speed_mps: float = 1.3
+    camera_height_m: float = 1.6
+    pedestrians: int = -1  # -1: the preset's default
+    crf: int = 20
+    noise_sigma: float = 1.5  # sensor noise, 8-bit levels
+    depth_every_s: float = 1.0  # ground-truth range maps every this many seconds (0: none)
+    metadata: bool = True  # write st3d/sv3d
+
+    def validate(self) -> None:
+        if self.preset not in PRESETS:
+            raise ConfigError(f"unknown preset {self.preset!r} (choose from {', '.join(PRESETS)})")
+        if self.layout not in LAYOUTS:
+            raise ConfigError(f"unknown layout {self.layout!r} (choose from {', '.join(LAYOUTS)})")
+        if self.seconds <= 0 or self.fps <= 0:
+            raise ConfigError("seconds and fps must be positive")
+        if self.eye_width < 16 or self.eye_height < 16 or self.eye_width % 2 or self.eye_height % 2:
+            raise ConfigError("eye sizes must be even and at least 16 px (H.264 needs even sizes)")
+        if len(self.misalignment_deg) != 3:
+            raise ConfigError("misalignment_deg needs three angles (X, Y, Z, degrees)")
+
+    @property
+    def n_frames(self) -> int:
+        return int(round(self.seconds * self.fps))
+
+    @property
+    def frame_size(self) -> tuple[int, int]:
+        """(width, height) of the encoded frame."""
+        w, h = self.eye_width, self.eye_height
+        if self.layout in ("sbs", "rl", "dup"):
+            return 2 * w, h
+        if self.layout == "tb":
+            return w, 2 * h
+        return w, h
+
+
+def preset_defaults(preset: str) -> dict:
+    return {"crowd": {"pedestrians": 28}, "stand": {"pedestrians": 6}}.get(preset, {"pedestrians": 6})
+
+
+def _plan(cfg: SynthConfig) -> tuple[PathPlan, float]:
+    """Walker's plan and the y of the side street it turns into."""
+    start = (5.5, 2.0)
+    if cfg.preset == "stand":
+        return PathPlan(start, 0.0, 0.0, 1.0, standing=True), 20.0
+    if cfg.preset == "straight":
+        return PathPlan(start, 1e6, 0.0, 1.0), 40.0
+    first = max(4.0, min(12.0, 0.35 * cfg.seconds * cfg.speed_mps))
+    radius = 3.0
+    side_y = start[1] + first + radius + 3.0  # the turn ends on the side street's south sidewalk
+    return PathPlan(start, first, 90.0, radius), side_y
+
+
+def make_scene(cfg: SynthConfig) -> tuple[Scene, PathPlan]:
+    plan, side_y = _plan(cfg)
+    travel = path_length_m(plan, cfg.seconds, cfg.speed_mps * 1.06)
+    peds = cfg.pedestrians if cfg.pedestrians >= 0 else preset_defaults(cfg.preset)["pedestrians"]
+    length = max(side_y + 45.0, plan.start[1] + travel + 45.0)
+    scene = build_scene(cfg.seed, side_y, length, side_length=max(60.0, travel + 40.0), pedestrians=peds,
+                        walker_x=plan.start[0])
+    return scene, plan
+
+
+def rig_transform(cfg: SynthConfig) -> np.ndarray:
+    """Right eye pose in the left eye's frame: baseline along x, misalignment rotation."""
+    return make_pose(rot_xyz_deg(cfg.misalignment_deg), np.array([cfg.baseline_m, 0.0, 0.0]))
+
+
+def trajectory(cfg: SynthConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Timestamps (frame / fps), left and right eye camera-to-world poses."""
+    _, plan = make_scene(cfg)
+    times = np.arange(cfg.n_frames) / cfg.fps
+    left = camera_poses(plan, times, cfg.speed_mps, cfg.camera_height_m, cfg.seed)
+    right = left @ rig_transform(cfg)
+    return times, left, right
+
+
+# ---------------------------------------------------------------- frame rendering (workers)
+_W: dict = {}
+
+
+def _init_worker(cfg_dict: dict) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)  # parallelism comes from the process pool
+    cfg = from_dict(SynthConfig, cfg_dict, "synth")
+    scene, _ = make_scene(cfg)
+    times, left, right = trajectory(cfg)
+    _W.update(cfg=cfg, renderer=Renderer(scene), times=times, left=left, right=right,
+              eye=Equirect(cfg.eye_width, cfg.eye_height, 180.0, 180.0))
+
+
+def _render_frame(i: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
+    cfg: SynthConfig = _W["cfg"]
+    r: Renderer = _W["renderer"]
+    t = float(_W["times"][i])
+    rng = np.random.default_rng([cfg.seed, i])
+    want_depth = cfg.depth_every_s > 0 and i % max(1, int(round(cfg.depth_every_s * cfg.fps))) == 0
+    eyes, ranges = [], []
+    for k, pose in enumerate((_W["left"][i], _W["right"][i])):
+        if cfg.layout in ("mono", "dup") and k == 1:
+            break
+        rgb, rng_m = r.render(_W["eye"], pose, t)
+        gain = np.float32(1.0 if k == 0 else 1.035)  # the two lenses never expose quite alike
+        img = rgb * (255.0 * gain)
+        img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(cfg.noise_sigma)
+        eyes.append(np.clip(img, 0, 255).astype(np.uint8))
+        ranges.append(rng_m.astype(np.float32))
+    if cfg.layout == "sbs":
+        frame = np.concatenate(eyes, axis=1)
+    elif cfg.layout == "rl":
+        frame = np.concatenate(eyes[::-1], axis=1)
+    elif cfg.layout == "tb":
+        frame = np.concatenate(eyes, axis=0)
+    elif cfg.layout == "dup":
+        frame = np.concatenate([eyes[0], eyes[0]], axis=1)
+    else:
+        frame = eyes[0]
+    depth = (ranges[0], ranges[1] if len(ranges) > 1 else ranges[0]) if want_depth else None
+    return np.ascontiguousarray(frame), depth
+
+
+def render_video(cfg: SynthConfig, out_dir: str | Path, name: str, jobs: int = 2, progress: bool = True) -> Path:
+    """Render ``cfg`` to ``out_dir/name.mp4`` with ground truth beside it; returns the mp4 path."""
+    from ..video import spherical
+    from ..video.io import H264Writer
+    from ..workspace import atomic_path
+
+    cfg.validate()
+    out_dir = Path(out_dir)
+    mp4 = out_dir / f"{name}.mp4"
+    gt_dir = out_dir / f"{name}.gt"
+    cfg_dict = dataclasses.asdict(cfg)
+    times, left, right = trajectory(cfg)
+    width, height = cfg.frame_size
+    with atomic_dir(gt_dir) as gt, atomic_path(mp4) as tmp:
+        (gt / "depth").mkdir()
+        writer = H264Writer(tmp, width, height, cfg.fps, crf=cfg.crf)
+        bar = tqdm(total=cfg.n_frames, desc=f"render {name}", unit="frame", disable=not progress, file=sys.stderr)
+
+        def consume(i: int, frame: np.ndarray, depth) -> None:
+            writer.write(frame)
+            if depth is not None:
+                np.savez_compressed(gt / "depth" / f"{i:06d}.npz", left=depth[0].astype(np.float16),
+                                    right=depth[1].astype(np.float16))
+            bar.update(1)
+
+        if jobs <= 1:
+            _init_worker(cfg_dict)
+            for i in range(cfg.n_frames):
+                consume(i, *_render_frame(i))
+        else:
+            with mp.get_context("spawn").Pool(jobs, initializer=_init_worker, initargs=(cfg_dict,)) as pool:
+                for i, (frame, depth) in enumerate(pool.imap(_render_frame, range(cfg.n_frames), chunksize=2)):
+                    consume(i, frame, depth)
+        writer.close()
+        bar.close()
+        if cfg.metadata:
+            stereo = {"sbs": "sbs", "rl": "rl", "tb": "tb", "dup": "sbs", "mono": "mono"}[cfg.layout]
+            spherical.inject(tmp, stereo, (0.0, 0.0, 0.25, 0.25))  # each eye: 180 x 180 degrees
+        write_tum(gt / "left.tum", times, left)
+        write_tum(gt / "right.tum", times, right)
+        steps = np.linalg.norm(np.diff(left[:, :3, 3], axis=0), axis=1)
+        atomic_write_json(gt / "rig.json", {
+            "world": "x east, y north, z up (gravity), metres",
+            "camera_axes": "OpenCV: x right, y down, z forward; poses camera-to-world",
+            "baseline_m": cfg.baseline_m,
+            "misalignment_deg_xyz": list(cfg.misalignment_deg),
+            "right_from_left": rig_transform(cfg).tolist(),
+            "fps": cfg.fps, "frames": cfg.n_frames, "duration_s": cfg.n_frames / cfg.fps,
+            "eye_width": cfg.eye_width, "eye_height": cfg.eye_height, "eye_hfov_deg": 180.0, "eye_vfov_deg": 180.0,
+            "frame_width": width, "frame_height": height, "layout": cfg.layout,
+            "path_length_m": float(steps.sum()),
+            "depth": "range along each ray in metres (float16, inf = sky), left and right eye",
+            "config": cfg_dict,
+        })
+    return mp4
+
+
+def load_rig(gt_dir: str | Path) -> dict:
+    return json.loads((Path(gt_dir) / "rig.json").read_text())
+
+
+def config_from_rig(gt_dir: str | Path) -> SynthConfig:
+    """Rebuild the exact config (and so the scene) of a rendered video."""
+    return from_dict(SynthConfig, load_rig(gt_dir)["config"], str(gt_dir))
+

@@ -1,0 +1,172 @@
+"""Where every artifact lives in a workspace, and atomic write helpers.
+
+Layout (all names from ``video_id`` / ``clip_id``)::
+
+    W/config.toml                 the resolved config of the last run
+    W/ledger.sqlite               per item and stage: status, figures, error (see ledger.py)
+    W/videos/<video_id>/          source media, info.json, probe.json
+    W/clips/<clip_id>/            rectified pairs and their calibration (rectify)
+    W/odometry/<clip_id>.tum      trajectories (odometry)
+    W/shards/*.parquet            training samples (shard)
+    W/logs/<stage>/<item>.log     tracebacks of failed items
+
+A file either exists complete or not at all: writers go to a temporary name in the same
+folder and ``os.replace`` it into place, so a killed run never leaves a file a re-run trusts.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator
+
+TMP_PREFIX = ".tmp-"
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
+def _fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_path(final: Path) -> Iterator[Path]:
+    """Yield a temporary path next to ``final``; on success it is renamed onto ``final``.
+
+    The temporary keeps ``final``'s suffix so that libraries choosing a format by
+    extension (PyAV, OpenCV) still work.
+    """
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=TMP_PREFIX, suffix=final.suffix, dir=final.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs are meant to be shared
+    try:
+        yield tmp_path
+        with contextlib.suppress(OSError):
+            with open(tmp_path, "rb+") as f:
+                os.fsync(f.fileno())
+        os.replace(tmp_path, final)
+        _fsync_dir(final.parent)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp_path.unlink()
+        raise
+
+
+@contextlib.contextmanager
+def atomic_dir(final: Path) -> Iterator[Path]:
+    """Yield a temporary folder; on success it replaces ``final`` (which may exist)."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=TMP_PREFIX + final.name + "-", dir=final.parent))
+    os.chmod(tmp, 0o777 & ~_UMASK)
+    try:
+        yield tmp
+        if final.exists():
+            old = final.with_name(TMP_PREFIX + "old-" + final.name)
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(final, old)
+            os.replace(tmp, final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, final)
+        _fsync_dir(final.parent)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
+
+
+def _json_default(o: Any) -> Any:
+    try:
+        import numpy as np
+
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def read_json(path: Path) -> Any:
+    return json.loads(Path(path).read_text())
+
+
+class Workspace:
+    """Paths of one workspace. Creating it makes the root folder, nothing else."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root).expanduser().resolve()
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    # --- fixed files
+    @property
+    def ledger_path(self) -> Path:
+        return self.root / "ledger.sqlite"
+
+    @property
+    def config_path(self) -> Path:
+        return self.root / "config.toml"
+
+    # --- per video
+    def video_dir(self, video_id: str) -> Path:
+        return self.root / "videos" / video_id
+
+    def media_path(self, video_id: str) -> Path:
+        """The fetched media; the extension is not trusted (probe reads the content)."""
+        return self.video_dir(video_id) / "source.media"
+
+    def info_path(self, video_id: str) -> Path:
+        return self.video_dir(video_id) / "info.json"
+
+    def probe_path(self, video_id: str) -> Path:
+        return self.video_dir(video_id) / "probe.json"
+
+    # --- per clip
+    def clip_dir(self, clip_id: str) -> Path:
+        return self.root / "clips" / clip_id
+
+    def odometry_dir(self) -> Path:
+        return self.root / "odometry"
+
+    def shards_dir(self) -> Path:
+        return self.root / "shards"
+
+    def log_path(self, stage: str, item: str) -> Path:
+        return self.root / "logs" / stage / f"{item}.log"
+
+    def clean_temporaries(self) -> int:
+        """Remove leftovers of killed writers (never trusted, never read). Returns the count."""
+        n = 0
+        for p in self.root.rglob(TMP_PREFIX + "*"):
+            with contextlib.suppress(OSError):
+                shutil.rmtree(p) if p.is_dir() else p.unlink()
+                n += 1
+        return n

@@ -1,0 +1,111 @@
+import subprocess
+import sys
+import textwrap
+import time
+
+import stagekit
+from stereourban.config import PipelineConfig
+from stereourban.executor import StageContext, run_stage
+from stereourban.ledger import Ledger
+from stereourban.manifest import Source
+from stereourban.workspace import TMP_PREFIX, Workspace, atomic_path
+
+
+def sources(*modes):
+    return [Source(f"v{i}", f"/nowhere/{i}.mp4", title=m) for i, m in enumerate(modes)]
+
+
+def ctx(tmp_path, force=False):
+    cfg = PipelineConfig()
+    cfg.executor.progress = False
+    return StageContext(Workspace(tmp_path / "ws"), cfg, force)
+
+
+def statuses(c):
+    with Ledger(c.workspace.ledger_path) as led:
+        return {e.item: (e.status, e.reason, e.attempts) for e in led.entries("echo")}
+
+
+def test_failure_isolation_skip_and_force(tmp_path):
+    c = ctx(tmp_path)
+    src = sources("ok", "fail", "filter", "crash", "ok")
+    s = run_stage(stagekit.STAGE, src, c, progress=False)
+    assert (s.done, s.failed, s.filtered, s.skipped) == (2, 2, 1, 0)
+    st = statuses(c)
+    assert st["v0"][0] == "done" and st["v4"][0] == "done"
+    assert st["v1"] == ("failed", "told to fail", 1)
+    assert st["v2"][:2] == ("filtered", "not walking")
+    assert st["v3"][0] == "failed" and st["v3"][1] == "ZeroDivisionError: boom"
+    assert "Traceback" in (c.workspace.root / "logs" / "echo" / "v3.log").read_text()
+    assert st["v0-c000"][0] == "done"  # per-clip children get their own rows
+    first = stagekit.out_path(c.workspace, "v0").read_text()
+
+    # re-run: done and filtered items are skipped, failed ones retried
+    s = run_stage(stagekit.STAGE, src, c, progress=False)
+    assert (s.done, s.failed, s.skipped) == (0, 2, 3)
+    assert statuses(c)["v1"][2] == 2
+    assert stagekit.out_path(c.workspace, "v0").read_text() == first
+
+    # an output that vanished is redone even though the ledger says done
+    stagekit.out_path(c.workspace, "v4").unlink()
+    s = run_stage(stagekit.STAGE, src, c, progress=False)
+    assert s.done == 1 and stagekit.out_path(c.workspace, "v4").is_file()
+
+    # --force redoes everything
+    s = run_stage(stagekit.STAGE, src, ctx(tmp_path, force=True), progress=False)
+    assert s.skipped == 0 and s.done == 2 and stagekit.out_path(c.workspace, "v0").read_text() != first
+
+
+def test_process_pool_records_a_dead_worker_and_finishes_the_rest(tmp_path):
+    c = ctx(tmp_path)
+    s = run_stage(stagekit.STAGE, sources("ok", "die", "ok", "fail"), c, jobs=2, progress=False)
+    st = statuses(c)
+    assert st["v1"][0] == "failed" and "worker process died" in st["v1"][1]
+    assert s.failed >= 2
+    # the dead worker may take queued items down with it: a re-run finishes them
+    run_stage(stagekit.STAGE, sources("ok", "die", "ok", "fail"), c, jobs=2, progress=False)
+    st = statuses(c)
+    assert st["v0"][0] == "done" and st["v2"][0] == "done"
+
+
+def test_kill_9_mid_write_leaves_no_output_and_rerun_completes(tmp_path):
+    ws_root = tmp_path / "ws"
+    code = textwrap.dedent(f"""
+        import sys; sys.path.insert(0, {str(stagekit.__file__.rsplit('/', 1)[0])!r})
+        import stagekit
+        from stereourban.config import PipelineConfig
+        from stereourban.executor import StageContext, run_stage
+        from stereourban.manifest import Source
+        from stereourban.workspace import Workspace
+        cfg = PipelineConfig(); cfg.executor.progress = False
+        run_stage(stagekit.STAGE, [Source("v0", "/x", title="slow")], StageContext(Workspace({str(ws_root)!r}), cfg))
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    out = ws_root / "out"
+    deadline = time.time() + 30
+    while time.time() < deadline and not (out.is_dir() and any(out.iterdir())):
+        time.sleep(0.05)
+    time.sleep(0.5)
+    proc.kill()
+    proc.wait()
+    assert not (out / "v0.txt").exists()  # only a temporary, never the final name
+    assert any(p.name.startswith(TMP_PREFIX) for p in out.iterdir())
+    ws = Workspace(ws_root)
+    with Ledger(ws.ledger_path) as led:
+        assert led.status("echo", "v0") == "pending"
+    assert ws.clean_temporaries() >= 1
+    c = ctx(tmp_path)
+    s = run_stage(stagekit.STAGE, [Source("v0", "/x", title="slow")], c, progress=False)
+    assert s.done == 1 and (out / "v0.txt").stat().st_size == 40_000_000
+    assert not any(p.name.startswith(TMP_PREFIX) for p in out.iterdir())
+
+
+def test_atomic_path_removes_temporary_on_error(tmp_path):
+    target = tmp_path / "a" / "f.bin"
+    try:
+        with atomic_path(target) as tmp:
+            tmp.write_bytes(b"half")
+            raise RuntimeError("writer died")
+    except RuntimeError:
+        pass
+    assert not target.exists() and list(target.parent.iterdir()) == []

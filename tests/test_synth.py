@@ -1,0 +1,184 @@
+"""The synthetic VR180 source: the test bed must be right for tests on it to mean anything."""
+
+import json
+import math
+
+import av
+import cv2
+import numpy as np
+import pytest
+
+from conftest import small
+from stereourban.geometry.camera import Equirect, Pinhole
+from stereourban.geometry.poses import euler_xyz_deg, invert_pose, make_pose, read_tum, rot_xyz_deg
+from stereourban.synth.render import Renderer
+from stereourban.synth.video import SynthConfig, config_from_rig, make_scene, trajectory
+from stereourban.video import spherical
+
+
+def decode_all(path):
+    with av.open(str(path)) as c:
+        s = c.streams.video[0]
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(s)]
+        return s, frames
+
+
+def test_file_decodes_at_stated_size_fps_and_carries_vr180_metadata(render):
+    mp4 = render("sbs")
+    with av.open(str(mp4)) as c:
+        s = c.streams.video[0]
+        assert (s.width, s.height) == (640, 320)
+        assert float(s.average_rate) == 10.0
+        frames = [f for f in c.decode(s)]
+    assert len(frames) == 10
+    assert [round(f.time, 6) for f in frames] == [i / 10 for i in range(10)]  # the source clock
+    info = spherical.read(mp4)
+    assert (info.stereo, info.projection, info.bounds) == ("sbs", "equirect", (0.0, 0.0, 0.25, 0.25))
+    assert info.hfov_deg == 180.0 and info.vfov_deg == 180.0
+    rig = json.loads((mp4.with_suffix(".gt") / "rig.json").read_text())
+    assert (rig["frame_width"], rig["frame_height"], rig["fps"], rig["frames"]) == (640, 320, 10.0, 10)
+
+
+def test_youtube_16x9_layout_with_non_square_eyes(render):
+    mp4 = render("wide", eye_width=320, eye_height=360)
+    s, frames = decode_all(mp4)
+    assert (s.width, s.height) == (640, 360) and frames[0].shape == (360, 640, 3)
+
+
+def test_ground_truth_rig_matches_the_stated_baseline_and_misalignment(render):
+    mp4 = render("sbs")
+    gt = mp4.with_suffix(".gt")
+    rig = json.loads((gt / "rig.json").read_text())
+    tl, left = read_tum(gt / "left.tum")
+    tr, right = read_tum(gt / "right.tum")
+    assert np.allclose(tl, np.arange(10) / 10) and np.allclose(tl, tr)
+    for L, R in zip(left, right):
+        rel = invert_pose(L) @ R
+        assert np.linalg.norm(rel[:3, 3]) == pytest.approx(rig["baseline_m"], abs=1e-5)
+        assert np.allclose(rel[:3, 3], [0.063, 0, 0], atol=1e-5)
+        assert np.allclose(euler_xyz_deg(rel[:3, :3]), rig["misalignment_deg_xyz"], atol=1e-4)
+    assert config_from_rig(gt) == small()
+
+
+def _warp_error(left_img, right_img, rng_left, pose_l, pose_r, eye):
+    """Median |left - right warped into left| over textured near pixels, using depth and poses."""
+    h, w = rng_left.shape
+    rays = eye.rays()
+    ok = np.isfinite(rng_left) & (rng_left < 40)
+    pts_cam = rays * np.where(ok, rng_left, 0)[..., None]
+    pts_w = pts_cam @ pose_l[:3, :3].T + pose_l[:3, 3]
+    Tr = invert_pose(pose_r)
+    in_r = pts_w @ Tr[:3, :3].T + Tr[:3, 3]
+    uv = eye.project(in_r).astype(np.float32)
+    warped = cv2.remap(right_img, uv[..., 0], uv[..., 1], cv2.INTER_LINEAR)
+    gl = cv2.cvtColor(left_img, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    gw = cv2.cvtColor(warped, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    grad = np.hypot(cv2.Sobel(gl, cv2.CV_32F, 1, 0), cv2.Sobel(gl, cv2.CV_32F, 0, 1))
+    sel = ok & (grad > 40)
+    sel[: h // 8] = sel[-h // 8:] = False
+    return float(np.median(np.abs(gl - gw)[sel])), int(sel.sum())
+
+
+def test_both_eyes_see_the_same_world_through_the_ground_truth_poses(render):
+    """Warping the decoded right eye into the left with GT depth and poses lines up; ignoring
+    the stated misalignment or baseline does not. So the file holds what the GT says."""
+    mis = [0.6, -0.8, 0.5]
+    mp4 = render("warp", eye_width=640, eye_height=640, seconds=0.2, misalignment_deg=mis, depth_every_s=0.1)
+    gt = mp4.with_suffix(".gt")
+    _, frames = decode_all(mp4)
+    _, left, right = trajectory(config_from_rig(gt))
+    eye = Equirect(640, 640)
+    rng_l = np.load(gt / "depth" / "000000.npz")["left"].astype(np.float32)
+    li, ri = frames[0][:, :640], frames[0][:, 640:]
+    err, n = _warp_error(li, ri, rng_l, left[0], right[0], eye)
+    no_mis = left[0] @ make_pose(np.eye(3), np.array([0.063, 0, 0]))
+    no_base = left[0] @ make_pose(rot_xyz_deg(mis), np.zeros(3))
+    err_mis, _ = _warp_error(li, ri, rng_l, left[0], no_mis, eye)
+    err_base, _ = _warp_error(li, ri, rng_l, left[0], no_base, eye)
+    assert n > 5000
+    assert err < 12.0, err
+    assert err < 0.6 * err_mis and err < 0.8 * err_base, (err, err_mis, err_base)
+
+
+def test_range_of_ground_pixels_is_exact():
+    cfg = small()
+    scene, _ = make_scene(cfg)
+    _, left, _ = trajectory(cfg)
+    eye = Equirect(200, 200)
+    _, rng = Renderer(scene).render(eye, left[0], 0.0)
+    d = eye.rays() @ left[0][:3, :3].T
+    down = d[..., 2] < -0.3
+    t_ground = -left[0][2, 3] / d[..., 2]
+    assert np.all(rng[down] <= t_ground[down] + 1e-3)  # nothing is ever seen through the ground
+    assert np.mean(np.abs(rng[down] - t_ground[down]) < 1e-3) > 0.8
+    assert np.isinf(rng[d[..., 2] > 0.995]).all()  # straight up: sky
+
+
+def test_pinhole_and_equirect_renders_agree_on_shared_rays():
+    """The same world point seen by two camera models has the same colour: one renderer for both."""
+    cfg = small()
+    scene, _ = make_scene(cfg)
+    _, left, _ = trajectory(cfg)
+    r = Renderer(scene)
+    eq, ph = Equirect(720, 720), Pinhole.from_hfov(320, 240, 80)
+    img_eq, _ = r.render(eq, left[0], 0.0)
+    img_ph, _ = r.render(ph, left[0], 0.0)
+    uv = eq.project(ph.rays()).astype(np.float32)
+    resampled = cv2.remap(img_eq, uv[..., 0], uv[..., 1], cv2.INTER_LINEAR)
+    assert np.median(np.abs(resampled - img_ph)) < 0.03
+
+
+def test_walking_presets_move_like_a_walker():
+    cfg = SynthConfig(preset="walk", seconds=12.0, fps=30.0)
+    t, left, _ = trajectory(cfg)
+    xyz = left[:, :3, 3]
+    length = np.linalg.norm(np.diff(xyz[:, :2], axis=0), axis=1).sum()
+    assert length == pytest.approx(1.3 * 12, rel=0.08)
+    fwd = left[:, :3, 2]
+    heading = np.degrees(np.arctan2(fwd[:, 0], fwd[:, 1]))
+    assert abs(heading[0]) < 15 and heading[-1] == pytest.approx(90, abs=20)  # the right turn
+    assert xyz[:, 2].mean() == pytest.approx(1.6, abs=0.03)
+    assert 0.008 < xyz[:, 2].std() < 0.04  # head bob
+    # bob at step frequency: the dominant vertical frequency is ~1.9 Hz
+    z = xyz[:, 2] - xyz[:, 2].mean()
+    f = np.fft.rfftfreq(len(z), 1 / 30)[np.argmax(np.abs(np.fft.rfft(z))[1:]) + 1]
+    assert f == pytest.approx(1.9, abs=0.2)
+    # gravity: the camera's down axis stays within a few degrees of world -z
+    down = left[:, :3, 1]
+    assert np.degrees(np.arccos(np.clip(-down[:, 2], -1, 1))).max() < 8
+
+
+def test_standing_preset_looks_around_without_walking():
+    t, left, _ = trajectory(SynthConfig(preset="stand", seconds=8.0))
+    xyz = left[:, :3, 3]
+    assert np.linalg.norm(xyz[:, :2] - xyz[0, :2], axis=1).max() < 0.1
+    fwd = left[:, :3, 2]
+    heading = np.degrees(np.unwrap(np.arctan2(fwd[:, 0], fwd[:, 1])))
+    assert heading.max() - heading.min() > 60
+
+
+def test_crowd_preset_has_moving_pedestrians():
+    scene, _ = make_scene(SynthConfig(preset="crowd"))
+    assert len(scene.pedestrians) >= 20
+    a, b = scene.pedestrians[0].boxes(0.0), scene.pedestrians[0].boxes(1.0)
+    moved = np.linalg.norm(((a[1].lo + a[1].hi) - (b[1].lo + b[1].hi))[:2] / 2)
+    assert 0.8 < moved < 1.7  # walking speed: 0.9-1.6 m/s
+    scene_w, _ = make_scene(SynthConfig(preset="walk"))
+    assert 3 <= len(scene_w.pedestrians) < len(scene.pedestrians)
+
+
+def test_rendering_is_deterministic(render, synth_dir):
+    a = render("sbs")
+    b = render("sbs-again")
+    _, fa = decode_all(a)
+    _, fb = decode_all(b)
+    assert all(np.array_equal(x, y) for x, y in zip(fa, fb))
+
+
+def test_scene_scale_is_metric():
+    """Photo textures are at metric scale: a brick course ~ 10 cm, not a repeat of the whole photo."""
+    from stereourban.synth import textures as tx
+
+    m = tx.material("brick_red")
+    assert 250 < m.texels_per_m < 500  # 512 px photo over 1.4 m
+    assert math.isclose(tx.material("asphalt").texels_per_m, 512 / 1.2, rel_tol=1e-6)
