@@ -168,6 +168,22 @@ def sample_cmd(out: Path = typer.Option(Path("data/sample-source"), help="Folder
     typer.echo(f"{len(sources)} sample videos in {out}; manifest {manifest}")
 
 
+@app.command("discover")
+def discover_cmd(query: str = typer.Argument(..., help="Search words, e.g. 'VR180 walking tour Tokyo'"),
+                 max_results: int = typer.Option(20, "--max", help="Search hits to examine"),
+                 out: Path = typer.Option(..., "--out", help="Manifest to write or merge into")) -> None:
+    """Build (or extend) a manifest from a YouTube search, keeping VR180-looking videos."""
+    from .discover import discover
+
+    try:
+        kept, skipped = discover(query, max_results, out)
+    except ManifestError as e:
+        _fail(str(e))
+    for vid, why in skipped:
+        typer.echo(f"skipped {vid}: {why}", err=True)
+    typer.echo(f"{len(kept)} new VR180 video(s) added to {out}")
+
+
 @app.command("version")
 def version_cmd() -> None:
     """Print the version."""

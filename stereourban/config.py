@@ -53,7 +53,7 @@ class ProbeConfig:
 
     check_frames: int = 4  # frames sampled across the file for the content check
     min_eye_px: int = 256  # smaller eyes are refused
-    identical_max_diff: float = 1.0  # mean |L-R| (8-bit) under this: the halves are one picture twice
+    mono_max_parallax: float = 1.2  # |L-R| relative to the image's 1-px texture; below: one picture twice
     min_match_ratio: float = 0.15  # fraction of left features matched in the right half with a stereo-like shift
 
 

@@ -58,6 +58,9 @@ def test_manifest_layout_overrides_detection(render):
 def test_mono_uploads_are_refused(render):
     with pytest.raises(Refused, match="mono: both halves identical"):
         probe(render("dup", layout="dup"))
+    # compression at 30 fps jitters the duplicated halves; still one picture twice
+    with pytest.raises(Refused, match="mono: both halves identical"):
+        probe(render("dup480", layout="dup", eye_width=480, eye_height=480, fps=30.0, seconds=1.0))
     with pytest.raises(Refused, match="mono: st3d metadata says monoscopic"):
         probe(render("mono", layout="mono"))
 

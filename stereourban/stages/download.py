@@ -55,8 +55,8 @@ def format_selector(cfg: DownloadConfig):
 
     def select(ctx: dict[str, Any]):
         formats = ctx.get("formats") or []
-        videos = [f for f in formats if f.get("vcodec") not in (None, "none")
-                  and (f.get("height") or 0) <= cfg.max_height]
+        # vcodec None means unknown (e.g. a direct file link), 'none' means audio only
+        videos = [f for f in formats if f.get("vcodec") != "none" and (f.get("height") or 0) <= cfg.max_height]
         if not videos:
             return
         def key(f: dict) -> tuple:
@@ -66,7 +66,7 @@ def format_selector(cfg: DownloadConfig):
             return (stereo, f.get("height") or 0, video_only != cfg.audio, f.get("tbr") or 0)
         best = max(videos, key=key)
         if cfg.audio and best.get("acodec") in (None, "none"):
-            audios = [f for f in formats if f.get("acodec") not in (None, "none") and f.get("vcodec") in (None, "none")]
+            audios = [f for f in formats if f.get("acodec") not in (None, "none") and f.get("vcodec") == "none"]
             if audios:
                 audio = max(audios, key=lambda f: f.get("abr") or 0)
                 yield {"format_id": f"{best['format_id']}+{audio['format_id']}", "requested_formats": [best, audio],
@@ -77,6 +77,15 @@ def format_selector(cfg: DownloadConfig):
         yield best
 
     return select
+
+
+class _QuietLogger:
+    """yt-dlp prints errors to stderr even when quiet; we report them through the ledger."""
+
+    def debug(self, msg: str) -> None:
+        pass
+
+    info = warning = error = debug
 
 
 def ydl_options(cfg: DownloadConfig, staging: Path, hooks: list) -> dict[str, Any]:
@@ -92,6 +101,7 @@ def ydl_options(cfg: DownloadConfig, staging: Path, hooks: list) -> dict[str, An
         "no_warnings": True,
         "noprogress": True,
         "progress_hooks": hooks,
+        "logger": _QuietLogger(),
         "enable_file_urls": True,
         "extractor_args": {"youtube": {"player_client": list(cfg.player_clients)}} if cfg.player_clients else {},
         "overwrites": False,
@@ -217,7 +227,9 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     info["stereourban"] = {"manifest": src.to_row()}
     atomic_write_json(ws.info_path(src.video_id), info)
     figures = {"bytes": got["bytes"], "seconds": round(time.time() - t0, 3), "format_id": got["format_id"],
-               "attempts": got["attempts"], "title": info.get("title", ""), "duration_s": info.get("duration")}
+               "attempts": got["attempts"], "title": info.get("title", "")}
+    if info.get("duration"):
+        figures["duration_s"] = info["duration"]
     if "how" in got:
         figures["how"] = got["how"]
     atomic_write_json(ws.video_dir(src.video_id) / "download.json", {"url": src.url, **figures})

@@ -29,7 +29,7 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     path = ctx.workspace.media_path(task.video_id)
     try:
         result = probe(path, task.args.get("layout") or None, cfg.check_frames, cfg.min_eye_px,
-                       cfg.identical_max_diff, cfg.min_match_ratio)
+                       cfg.mono_max_parallax, cfg.min_match_ratio)
     except Refused as e:
         raise Filtered(f"refused: {e}") from None
     except Broken as e:

@@ -106,7 +106,10 @@ def _gray_small(img: np.ndarray, max_w: int = 640) -> np.ndarray:
 def stereo_evidence(left: np.ndarray, right: np.ndarray) -> dict[str, float]:
     """How much two eye images look like a stereo pair of one scene.
 
-    Returns the mean absolute difference, the correlation of the eyes' hue-saturation
+    Returns the parallax ratio (mean |L - R| after matching R's brightness to L, divided by
+    L's own mean one-pixel-shift difference: ~0 for one picture twice, whatever compression
+    added; several for a real pair, whose near structure shifts by pixels), the correlation
+    of the eyes' hue-saturation
     histograms (two eyes of one scene have nearly the same colours; works without texture),
     the fraction of left ORB features matched in the right eye with a stereo-like shift
     (|dy| small, dx not strongly negative), and the 90th percentile of |dx| of those matches
@@ -123,7 +126,11 @@ def stereo_evidence(left: np.ndarray, right: np.ndarray) -> dict[str, float]:
     gl, gr = _gray_small(left), _gray_small(right)
     if gl.shape != gr.shape:
         gr = cv2.resize(gr, (gl.shape[1], gl.shape[0]), interpolation=cv2.INTER_AREA)
-    diff = float(np.mean(np.abs(gl.astype(np.float32) - gr.astype(np.float32))))
+    fl, fr = gl.astype(np.float32), gr.astype(np.float32)
+    fr = (fr - fr.mean()) / max(float(fr.std()), 1e-3) * float(fl.std()) + float(fl.mean())
+    diff = float(np.mean(np.abs(fl - fr)))
+    texture = float(np.mean(np.abs(fl[:, 1:] - fl[:, :-1])))
+    parallax = diff / max(texture, 1e-3)
     h, w = gl.shape
     # central part of each eye: equirect distortion is mild there and both eyes see it
     crop = (slice(int(0.2 * h), int(0.8 * h)), slice(int(0.15 * w), int(0.85 * w)))
@@ -131,7 +138,7 @@ def stereo_evidence(left: np.ndarray, right: np.ndarray) -> dict[str, float]:
     kl, dl = orb.detectAndCompute(np.ascontiguousarray(gl[crop]), None)
     kr, dr = orb.detectAndCompute(np.ascontiguousarray(gr[crop]), None)
     if dl is None or dr is None or len(kl) < 20 or len(kr) < 20:
-        return {"mean_abs_diff": diff, "hist_corr": hist_corr, "features": float(len(kl or [])),
+        return {"parallax_ratio": parallax, "hist_corr": hist_corr, "features": float(len(kl or [])),
                 "stereo_match_ratio": 0.0, "dx_p90_px": 0.0}
     matches = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(dl, dr, k=2)
     good = [m[0] for m in matches if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
@@ -141,7 +148,7 @@ def stereo_evidence(left: np.ndarray, right: np.ndarray) -> dict[str, float]:
     ok = (np.abs(dy) < max(2.0, 0.012 * h)) & (dx > -max(2.0, 0.01 * w)) & (dx < 0.25 * w)
     ratio = float(ok.sum()) / max(len(kl), 1)
     p90 = float(np.percentile(np.abs(dx[ok]), 90)) if ok.any() else 0.0
-    return {"mean_abs_diff": diff, "hist_corr": hist_corr, "features": float(len(kl)), "stereo_match_ratio": ratio,
+    return {"parallax_ratio": parallax, "hist_corr": hist_corr, "features": float(len(kl)), "stereo_match_ratio": ratio,
             "dx_p90_px": p90}
 
 
@@ -165,7 +172,7 @@ def _decode_at(container, stream, t: float, tolerance_s: float) -> np.ndarray | 
 
 
 def probe(path: str | Path, layout_override: str | None = None, check_frames: int = 4, min_eye_px: int = 256,
-          identical_max_diff: float = 1.0, min_match_ratio: float = 0.15) -> ProbeResult:
+          mono_max_parallax: float = 1.2, min_match_ratio: float = 0.15) -> ProbeResult:
     """Probe ``path``. Raises Broken (unreadable) or Refused (not usable VR180 stereo) with the reason."""
     import av
 
@@ -262,14 +269,14 @@ def probe(path: str | Path, layout_override: str | None = None, check_frames: in
             raise Broken(f"truncated: no frame decodes near the end ({last_t:.1f} s of {duration:.1f} s)")
 
         if not layout:
-            layout = _detect_layout(frames, width, height, identical_max_diff, min_match_ratio)
+            layout = _detect_layout(frames, width, height, mono_max_parallax, min_match_ratio)
         ev = [stereo_evidence(*split_eyes(f, layout)) for f in frames]
         content = {k: float(np.median([e[k] for e in ev])) for k in ev[0]}
         content["frames_checked"] = len(frames)
-        if content["mean_abs_diff"] < identical_max_diff or (
-                content["dx_p90_px"] < 0.5 and content["stereo_match_ratio"] > 0.5):
-            raise Refused(f"mono: both halves identical (mean |L-R| {content['mean_abs_diff']:.2f}, "
-                          f"p90 |dx| {content['dx_p90_px']:.2f} px): a monoscopic video in a stereo frame")
+        if content["parallax_ratio"] < mono_max_parallax:
+            raise Refused(f"mono: both halves identical (parallax ratio {content['parallax_ratio']:.2f} < "
+                          f"{mono_max_parallax:g}, p90 |dx| {content['dx_p90_px']:.2f} px): "
+                          "a monoscopic video in a stereo frame")
         said = (f"metadata says {meta['st3d']} {meta['sv3d'] or 'no projection'} {hfov:g}x{vfov:g} deg, but "
                 if meta["st3d"] else "")
         if content["hist_corr"] < 0.5:
@@ -291,7 +298,7 @@ def probe(path: str | Path, layout_override: str | None = None, check_frames: in
             eye_width=ew, eye_height=eh, eye_hfov_deg=hfov, eye_vfov_deg=vfov, metadata=meta, content=content)
 
 
-def _detect_layout(frames: list[np.ndarray], width: int, height: int, identical_max_diff: float,
+def _detect_layout(frames: list[np.ndarray], width: int, height: int, mono_max_parallax: float,
                    min_match_ratio: float) -> str:
     """Pick sbs or tb from the content when no metadata says; refuse when neither fits."""
     scores = {}
@@ -301,7 +308,7 @@ def _detect_layout(frames: list[np.ndarray], width: int, height: int, identical_
             continue
         ev = [stereo_evidence(*split_eyes(f, layout)) for f in frames[:2]]
         scores[layout] = float(np.median([e["stereo_match_ratio"] for e in ev]))
-        if np.median([e["mean_abs_diff"] for e in ev]) < identical_max_diff:
+        if np.median([e["parallax_ratio"] for e in ev]) < mono_max_parallax:
             return layout  # identical halves: the mono check reports it with figures
     best = max(scores, key=scores.get) if scores else None
     if best is None or scores[best] < min_match_ratio:
