@@ -1,9 +1,14 @@
-"""`make bench`: speed of what the pipeline has so far, measured against its floor, as JSON.
+"""`make bench`: speed of what the pipeline has so far, measured against the real
+alternatives and the decode floor in the same run, as JSON (benchmarks/report.json).
 
-- synth: render time per stereo frame (two 960x960 eyes) and a 10 s / 30 fps clip's
-  projected wall time with 1 and 2 worker processes (target: a couple of minutes).
-- decode: frames/s of a decode-only pass over the sample video (the pipeline's floor).
-- probe: seconds per video, and its ratio to decoding the same file.
+- rectify_per_eye: our precomputed-map remap vs FFmpeg's v360 filter vs py360convert.e2p for
+  the same eye and view, ms per eye and speed-ups (targets: >= 3x v360, >= 20x e2p), with
+  the views' agreement; at the default 960 px eye -> 640x480 and at 2880 px -> 960x720.
+- rectify_stage: the whole stage on a clip vs a decode-only pass of the same clip (target
+  <= 1.3x), on the sample (1920x960) and on a YouTube-like 3840x2160 source.
+- rectify_memory: peak RSS for a 3 s and a 12 s clip (flat: no clip held in memory).
+- synth: render time per stereo frame and a 10 s / 30 fps clip's wall time.
+- decode/probe: the sample's decode rate and probe's cost relative to it.
 """
 
 from __future__ import annotations
@@ -73,7 +78,9 @@ def main() -> None:
     args = ap.parse_args()
     report = {"machine": {"cpus": __import__("os").cpu_count(), "python": platform.python_version(),
                           "platform": platform.platform()}}
-    report["synth_render"] = bench_render()
+    from benchmarks import rectify as rb
+
+    report["rectify_per_eye"] = [rb.per_eye(960, 640, 480), rb.per_eye(2880, 960, 720)]
     sample = Path(args.sample)
     if not sample.is_file():
         from stereourban.synth.video import SynthConfig, render_video
@@ -81,8 +88,20 @@ def main() -> None:
         tmp = Path(tempfile.mkdtemp())
         sample = render_video(SynthConfig(seconds=4.0), tmp, "walk", jobs=2, progress=False)
     report["decode_and_probe"] = bench_decode_and_probe(sample)
+    crowd = sample.with_name("crowd-01.mp4")  # 960x1080 eyes: upscaled 2x it is YouTube's 16:9 VR180
+    uhd = rb.make_uhd_source(crowd if crowd.is_file() else sample, Path("data/bench/uhd-3840x2160.mp4"))
+    report["rectify_stage"] = [rb.stage_vs_decode(str(sample)), rb.stage_vs_decode(str(uhd))]
+    report["rectify_memory"] = rb.memory_vs_length(str(sample))
+    report["synth_render"] = bench_render()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+    for e in report["rectify_per_eye"]:
+        print(f"rectify {e['eye']} -> {e['view']}: ours {e['ours_ms']} ms/eye, v360 {e['v360_ms']} ms "
+              f"({e['speedup_vs_v360']}x), py360convert {e['py360convert_ms']} ms ({e['speedup_vs_py360convert']}x)")
+    for e in report["rectify_stage"]:
+        print(f"rectify stage on {e['source']}: {e['rectify_s']} s vs decode-only {e['decode_only_s']} s = {e['ratio']}x")
+    m = report["rectify_memory"]
+    print(f"rectify memory: {m} (long/short {m['ratio_long_over_short']})")
     r, d = report["synth_render"], report["decode_and_probe"]
     print(f"synth: {r['ms_per_stereo_frame_1_process']} ms per 960x960 stereo frame; 10 s clip ~"
           f"{r['projected_10s_30fps_clip_s_2_processes']} s with 2 processes")

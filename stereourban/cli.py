@@ -34,7 +34,7 @@ def _fail(msg: str, code: int = 2) -> None:
 
 
 def _prepare(manifest: Path, workspace: Path, config: Optional[Path], executor: str,
-             quiet: bool) -> tuple[list[Source], Workspace, PipelineConfig]:
+             quiet: bool, preview: bool = False) -> tuple[list[Source], Workspace, PipelineConfig]:
     """Validate everything before writing anything."""
     if executor != "local":
         _fail(f"--executor {executor!r} is not available in this version; use 'local'")
@@ -45,6 +45,8 @@ def _prepare(manifest: Path, workspace: Path, config: Optional[Path], executor: 
         _fail(str(e))
     if quiet:
         cfg.executor.progress = False
+    if preview:
+        cfg.rectify.preview = True
     ws = Workspace(workspace)
     ws.clean_temporaries()
     atomic_write_text(ws.config_path, dump_config(cfg))  # the resolved config, next to the outputs
@@ -53,11 +55,11 @@ def _prepare(manifest: Path, workspace: Path, config: Optional[Path], executor: 
 
 
 def _run_stages(names: list[str], manifest: Path, workspace: Path, config: Optional[Path], jobs: Optional[int],
-                force: bool, executor: str, quiet: bool) -> None:
+                force: bool, executor: str, quiet: bool, preview: bool = False) -> None:
     from .executor import StageContext, run_stage
     from .stages import get_stage
 
-    sources, ws, cfg = _prepare(manifest, workspace, config, executor, quiet)
+    sources, ws, cfg = _prepare(manifest, workspace, config, executor, quiet, preview)
     ctx = StageContext(ws, cfg, force)
     failed = 0
     for name in names:
@@ -73,14 +75,23 @@ def _run_stages(names: list[str], manifest: Path, workspace: Path, config: Optio
         raise typer.Exit(1)
 
 
+PreviewOpt = typer.Option(False, "--preview", help="rectify: write preview.png and anaglyph.png per clip.")
+
+
 def _stage_command(name: str, help_text: str) -> None:
     def command(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config: Optional[Path] = ConfigOpt,
                 jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: str = ExecutorOpt,
                 quiet: bool = QuietOpt) -> None:
         _run_stages([name], manifest, workspace, config, jobs, force, executor, quiet)
 
-    command.__doc__ = help_text
-    app.command(name)(command)
+    def with_preview(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config: Optional[Path] = ConfigOpt,
+                     jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: str = ExecutorOpt,
+                     quiet: bool = QuietOpt, preview: bool = PreviewOpt) -> None:
+        _run_stages([name], manifest, workspace, config, jobs, force, executor, quiet, preview)
+
+    fn = with_preview if name == "rectify" else command
+    fn.__doc__ = help_text
+    app.command(name)(fn)
 
 
 def _register() -> None:
@@ -93,11 +104,11 @@ def _register() -> None:
 @app.command("run")
 def run_all(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config: Optional[Path] = ConfigOpt,
             jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: str = ExecutorOpt,
-            quiet: bool = QuietOpt) -> None:
+            quiet: bool = QuietOpt, preview: bool = PreviewOpt) -> None:
     """Every stage, in order."""
     from .stages import all_stages
 
-    _run_stages([s.name for s in all_stages()], manifest, workspace, config, jobs, force, executor, quiet)
+    _run_stages([s.name for s in all_stages()], manifest, workspace, config, jobs, force, executor, quiet, preview)
 
 
 @app.command("inspect")

@@ -58,6 +58,28 @@ class ProbeConfig:
 
 
 @dataclass
+class RectifyConfig:
+    """Clips and rectified pinhole views (see stages/rectify.py)."""
+
+    clip_s: float = 60.0  # clip length
+    min_clip_s: float = 10.0  # a shorter remainder joins the previous clip; a shorter video is dropped
+    rate_hz: float = 10.0  # frames sampled per second for odometry (source frames nearest these times)
+    width: int = 640
+    height: int = 480
+    hfov_deg: float = 90.0  # horizontal field of view of the pinhole views; square pixels, centred
+    crf: int = 12  # H.264 quality of rectified.mp4 (lower = better; 12 is near-lossless luma: PSNR ~50 dB)
+    preset: str = "ultrafast"  # x264 preset: encoding must not slow the stage below the decode floor
+    estimate_misalignment: bool = True  # fit the right lens's rotation per clip (else assume none)
+    estimate_frames: int = 8  # at most this many keyframes feed the fit (2 already give ~0.005 deg)
+    estimate_points: int = 600  # features matched per estimation frame
+    min_estimate_frames: int = 6  # seek-decode more frames when the clip has fewer keyframes
+    residual_frames: int = 10  # rectified pairs checked for residual vertical disparity
+    max_residual_dy_px: float = 1.0  # p90 of |dy| above this fails the clip
+    max_missing_frac: float = 0.1  # more sampled frames missing than this (gaps, early end) fails the clip
+    preview: bool = False  # write preview.png (epipolar lines) and anaglyph.png per clip
+
+
+@dataclass
 class PipelineConfig:
     """All stages' settings. ``name`` is informational (shown by inspect)."""
 
@@ -65,6 +87,7 @@ class PipelineConfig:
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     download: DownloadConfig = field(default_factory=DownloadConfig)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
+    rectify: RectifyConfig = field(default_factory=RectifyConfig)
 
 
 def _type_ok(value: Any, tp: Any) -> bool:

@@ -125,10 +125,19 @@ def _execute(stage: Stage, task: Task, ctx: StageContext) -> _Result:
     return _Result(task, outcome, t0, time.time() - t0, trace)
 
 
+def _downstream(stage: Stage) -> list[str]:
+    from .stages import all_stages
+
+    names = [s.name for s in all_stages()]
+    return names[names.index(stage.name) + 1:] if stage.name in names else []
+
+
 def run_stage(stage: Stage, sources: list[Source], ctx: StageContext, *, jobs: int = 1,
               progress: bool = True) -> StageSummary:
-    """Run ``stage`` over every task that is not finished yet (all of them with ``ctx.force``)."""
+    """Run ``stage`` over every task that is not finished yet (all of them with ``ctx.force``).
+    Redoing an item invalidates its later stages' outcomes, so they run again too."""
     ws = ctx.workspace
+    later = _downstream(stage)
     summary = StageSummary(stage.name)
     with Ledger(ws.ledger_path) as ledger:
         todo = []
@@ -143,6 +152,10 @@ def run_stage(stage: Stage, sources: list[Source], ctx: StageContext, *, jobs: i
 
         def record(res: _Result) -> None:
             o, t = res.outcome, res.task
+            if t.kind == "clip":
+                ledger.forget_downstream(later, item=t.item)
+            else:
+                ledger.forget_downstream(later, video_id=t.video_id)
             ledger.record(stage.name, t.item, t.video_id, t.kind, o.status, o.reason, o.figures,
                           res.started, res.seconds)
             for item, status, reason, figures in o.children:

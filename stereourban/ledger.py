@@ -117,6 +117,17 @@ class Ledger:
         with self._db:
             self._db.execute("DELETE FROM entries WHERE stage=? AND item=?", (stage, item))
 
+    def forget_downstream(self, stages: list[str], video_id: str | None = None, item: str | None = None) -> int:
+        """Drop later stages' outcomes that depended on work just redone: every entry of the
+        video (its clips too) for a video-level redo, or of the one clip for a clip-level one."""
+        if not stages:
+            return 0
+        marks = ",".join("?" * len(stages))
+        col, val = ("video_id", video_id) if item is None else ("item", item)
+        with self._db:
+            cur = self._db.execute(f"DELETE FROM entries WHERE stage IN ({marks}) AND {col}=?", (*stages, val))
+        return cur.rowcount
+
     def history(self, stage: str, item: str) -> list[tuple[str, str]]:
         return list(self._db.execute(
             "SELECT status, reason FROM history WHERE stage=? AND item=? ORDER BY rowid", (stage, item)))

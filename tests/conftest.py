@@ -10,8 +10,26 @@ import pytest
 from stereourban.synth.video import SynthConfig, render_video
 
 REPO = Path(__file__).resolve().parents[1]
-FIXTURES = REPO.parent / "shared" / "fixtures"
+
+
+def _fixtures() -> Path:
+    """The project's shared real-file fixtures: $STEREOURBAN_FIXTURES, ../shared/fixtures beside the
+    checkout (as CI lays it out), or the workplace's copy."""
+    for cand in (os.environ.get("STEREOURBAN_FIXTURES"), REPO.parent / "shared" / "fixtures", "/work/shared/fixtures"):
+        if cand and (Path(cand) / "vr180_sbs_equi_spatialmedia.mp4").is_file():
+            return Path(cand)
+    return REPO.parent / "shared" / "fixtures"
+
+
+FIXTURES = _fixtures()
 SPATIALMEDIA_MP4 = FIXTURES / "vr180_sbs_equi_spatialmedia.mp4"
+
+
+@pytest.fixture
+def spatialmedia_mp4() -> Path:
+    if not SPATIALMEDIA_MP4.is_file():
+        pytest.skip(f"shared fixture not found ({SPATIALMEDIA_MP4}); set STEREOURBAN_FIXTURES")
+    return SPATIALMEDIA_MP4
 
 os.environ.setdefault("TQDM_DISABLE", "1")
 

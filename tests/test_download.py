@@ -112,6 +112,19 @@ def test_local_files_are_linked_or_copied_never_moved(tmp_path, render):
     assert not os.path.samefile(src_file, c2.workspace.media_path("a"))
 
 
+def test_a_changed_local_file_is_taken_again(tmp_path, render):
+    a = tmp_path / "a.mp4"
+    shutil.copyfile(render("sbs"), a)
+    c = ctx(tmp_path)
+    run_stage(download.STAGE, [Source("v", str(a))], c, progress=False)
+    assert run_stage(download.STAGE, [Source("v", str(a))], c, progress=False).skipped == 1
+    tmp = tmp_path / "new.mp4"
+    shutil.copyfile(render("dup", layout="dup"), tmp)
+    os.replace(tmp, a)  # re-rendered in place: a new file at the same path
+    s = run_stage(download.STAGE, [Source("v", str(a))], c, progress=False)
+    assert s.done == 1 and c.workspace.media_path("v").read_bytes() == a.read_bytes()
+
+
 def test_a_changed_url_is_fetched_again(tmp_path, render):
     a, b = tmp_path / "a.mp4", tmp_path / "b.mp4"
     shutil.copyfile(render("sbs"), a)

@@ -109,3 +109,19 @@ def test_atomic_path_removes_temporary_on_error(tmp_path):
     except RuntimeError:
         pass
     assert not target.exists() and list(target.parent.iterdir()) == []
+
+
+def test_redoing_an_item_invalidates_its_later_stages(tmp_path):
+    from stereourban.stages import download
+
+    c = ctx(tmp_path)
+    with Ledger(c.workspace.ledger_path) as led:
+        led.record("probe", "v0", "v0", "video", "done")
+        led.record("rectify", "v0-c000", "v0", "clip", "done")
+        led.record("probe", "v1", "v1", "video", "done")
+    src = tmp_path / "a.mp4"
+    src.write_bytes(b"x" * 10)
+    run_stage(download.STAGE, [Source("v0", str(src))], c, progress=False)
+    with Ledger(c.workspace.ledger_path) as led:
+        assert led.status("probe", "v0") == "pending" and led.status("rectify", "v0-c000") == "pending"
+        assert led.status("probe", "v1") == "done"  # other videos keep theirs

@@ -6,7 +6,6 @@ import av
 import numpy as np
 import pytest
 
-from conftest import SPATIALMEDIA_MP4
 from stereourban.geometry.camera import Pinhole
 from stereourban.synth.render import Renderer
 from stereourban.synth.video import make_scene, trajectory
@@ -85,10 +84,10 @@ def test_two_unrelated_pictures_are_refused(tmp_path, render):
         probe(p)
 
 
-def test_the_reference_fixture_metadata_is_read_and_its_test_pattern_refused():
+def test_the_reference_fixture_metadata_is_read_and_its_test_pattern_refused(spatialmedia_mp4):
     # Google's injector tagged an ffmpeg test pattern: two different colour patterns, no scene
     with pytest.raises(Refused) as e:
-        probe(SPATIALMEDIA_MP4)
+        probe(spatialmedia_mp4)
     assert "metadata says sbs equirect 180x180 deg" in str(e.value)
     assert "unrelated pictures" in str(e.value)
 

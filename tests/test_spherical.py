@@ -1,7 +1,6 @@
 import av
 import numpy as np
 
-from conftest import SPATIALMEDIA_MP4
 from stereourban.video import spherical
 from stereourban.video.io import H264Writer
 
@@ -11,8 +10,8 @@ def frames(n=6, w=128, h=64):
     return [rng.integers(0, 255, (h, w, 3), dtype=np.uint8) for _ in range(n)]
 
 
-def test_reads_googles_reference_injector_output():
-    info = spherical.read(SPATIALMEDIA_MP4)
+def test_reads_googles_reference_injector_output(spatialmedia_mp4):
+    info = spherical.read(spatialmedia_mp4)
     assert info.stereo == "sbs" and info.projection == "equirect"
     assert info.bounds == (0.0, 0.0, 0.25, 0.25) and info.hfov_deg == 180.0 and info.vfov_deg == 180.0
 
@@ -23,7 +22,7 @@ def _side_data(path):
         return {str(k).split(".")[-1]: bytes(v) for k, v in f.side_data.items()}
 
 
-def test_injected_boxes_equal_the_reference_and_ffmpeg_reads_them(tmp_path):
+def test_injected_boxes_equal_the_reference_and_ffmpeg_reads_them(tmp_path, spatialmedia_mp4):
     p = tmp_path / "a.mp4"
     with H264Writer(p, 128, 64, 10) as w:
         for f in frames():
@@ -33,7 +32,7 @@ def test_injected_boxes_equal_the_reference_and_ffmpeg_reads_them(tmp_path):
     info = spherical.read(p)
     assert (info.stereo, info.projection, info.bounds) == ("tb", "equirect", (0.0, 0.0, 0.25, 0.25))
     # FFmpeg parses our boxes into the same SPHERICAL struct as the reference file's
-    assert _side_data(p)["SPHERICAL"] == _side_data(SPATIALMEDIA_MP4)["SPHERICAL"]
+    assert _side_data(p)["SPHERICAL"] == _side_data(spatialmedia_mp4)["SPHERICAL"]
     assert _side_data(p)["STEREO3D"][:4] == (2).to_bytes(4, "little")  # AV_STEREO3D_TOPBOTTOM
 
 

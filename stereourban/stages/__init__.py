@@ -6,9 +6,9 @@ from ..executor import Stage
 
 
 def all_stages() -> list[Stage]:
-    from . import download, probe
+    from . import download, probe, rectify
 
-    return [download.STAGE, probe.STAGE]
+    return [download.STAGE, probe.STAGE, rectify.STAGE]
 
 
 def get_stage(name: str) -> Stage:

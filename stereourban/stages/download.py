@@ -46,8 +46,23 @@ def _complete(task: Task, ws: Workspace, entry: Entry) -> bool:
     if not (ws.media_path(vid).is_file() and ws.info_path(vid).is_file()):
         return False
     rec = ws.video_dir(vid) / "download.json"
+    if not rec.is_file():
+        return False
+    done = read_json(rec)
     # a changed URL in the manifest means a different source: fetch again
-    return rec.is_file() and read_json(rec).get("url") == task.args["source"]["url"]
+    if done.get("url") != task.args["source"]["url"]:
+        return False
+    # a local file that changed since (re-exported, re-rendered) is taken again
+    local = Source.from_row(task.args["source"]).local_path
+    return local is None or _stamp(local) == done.get("source_stamp")
+
+
+def _stamp(path: Path) -> list[int] | None:
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return [st.st_size, st.st_mtime_ns]
 
 
 def format_selector(cfg: DownloadConfig):
@@ -214,7 +229,7 @@ def _take_local(src: Source, cfg: DownloadConfig, ws: Workspace) -> dict[str, An
             "uploader": "", "license": src.license, "chapters": [], "webpage_url": src.url,
             "extractor": "local", "ext": path.suffix.lstrip(".")}
     return {"info": info, "bytes": path.stat().st_size, "format_id": "local", "ext": path.suffix.lstrip("."),
-            "how": how, "attempts": 1}
+            "how": how, "attempts": 1, "source_stamp": _stamp(path)}
 
 
 def run(task: Task, ctx: StageContext) -> Outcome:
@@ -232,7 +247,8 @@ def run(task: Task, ctx: StageContext) -> Outcome:
         figures["duration_s"] = info["duration"]
     if "how" in got:
         figures["how"] = got["how"]
-    atomic_write_json(ws.video_dir(src.video_id) / "download.json", {"url": src.url, **figures})
+    atomic_write_json(ws.video_dir(src.video_id) / "download.json",
+                      {"url": src.url, "source_stamp": got.get("source_stamp"), **figures})
     return Outcome(figures=figures)
 
 

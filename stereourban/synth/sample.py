@@ -16,7 +16,7 @@ from .video import SynthConfig, load_rig, render_video
 SAMPLE: dict[str, SynthConfig] = {
     "walk-01": SynthConfig(preset="walk", seconds=12.0, seed=1),
     "crowd-01": SynthConfig(preset="crowd", seconds=12.0, seed=2, eye_width=960, eye_height=1080),
-    "stand-01": SynthConfig(preset="stand", seconds=8.0, seed=3),
+    "stand-01": SynthConfig(preset="stand", seconds=12.0, seed=3),
     "mono-01": SynthConfig(preset="walk", seconds=2.0, seed=4, eye_width=480, eye_height=480, layout="dup"),
 }
 CAPTIONS = {

@@ -53,6 +53,7 @@ class SynthConfig:
     camera_height_m: float = 1.6
     pedestrians: int = -1  # -1: the preset's default
     crf: int = 20
+    gop_s: float = 2.0  # keyframe interval, like typical uploads (x264's default would be 250 frames)
     noise_sigma: float = 1.5  # sensor noise, 8-bit levels
     depth_every_s: float = 1.0  # ground-truth range maps every this many seconds (0: none)
     metadata: bool = True  # write st3d/sv3d
@@ -185,7 +186,7 @@ def render_video(cfg: SynthConfig, out_dir: str | Path, name: str, jobs: int = 2
     width, height = cfg.frame_size
     with atomic_dir(gt_dir) as gt, atomic_path(mp4) as tmp:
         (gt / "depth").mkdir()
-        writer = H264Writer(tmp, width, height, cfg.fps, crf=cfg.crf)
+        writer = H264Writer(tmp, width, height, cfg.fps, crf=cfg.crf, gop=max(1, int(round(cfg.gop_s * cfg.fps))))
         bar = tqdm(total=cfg.n_frames, desc=f"render {name}", unit="frame", disable=not progress, file=sys.stderr)
 
         def consume(i: int, frame: np.ndarray, depth) -> None:

@@ -1,0 +1,165 @@
+"""Rectifier benchmarks: ours vs py360convert.e2p and FFmpeg's v360 on the same eye and view;
+the whole rectify stage vs a decode-only pass of the same clip; memory vs clip length."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from fractions import Fraction
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def _eye_image(size: int) -> np.ndarray:
+    from stereourban.geometry.camera import Equirect
+    from stereourban.synth.render import Renderer
+    from stereourban.synth.video import SynthConfig, make_scene, trajectory
+
+    cfg = SynthConfig(seconds=1.0)
+    scene, _ = make_scene(cfg)
+    _, left, _ = trajectory(cfg)
+    small = Renderer(scene).render(Equirect(960, 960), left[0], 0.0)[0]
+    img = (np.clip(small, 0, 1) * 255).astype(np.uint8)
+    return cv2.resize(img, (size, size), interpolation=cv2.INTER_CUBIC) if size != 960 else img
+
+
+def _timeit(fn, reps: int) -> float:
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        fn()
+    return (time.perf_counter() - t0) / reps * 1000
+
+
+def per_eye(eye_px: int, out_w: int, out_h: int, hfov: float = 90.0) -> dict:
+    import av
+    import py360convert
+
+    from stereourban.geometry.camera import Equirect, Pinhole
+    from stereourban.geometry.rectify import build_map
+
+    img = _eye_image(eye_px)
+    pin = Pinhole.from_hfov(out_w, out_h, hfov)
+    vfov = float(np.degrees(2 * np.arctan((out_h / 2) / pin.fy)))
+    t0 = time.perf_counter()
+    m = build_map(Equirect(eye_px, eye_px), pin, np.eye(3))
+    build_ms = (time.perf_counter() - t0) * 1000
+    ours_ms = _timeit(lambda: m.apply(img), 50)
+    ours = m.apply(img)
+
+    graph = av.filter.Graph()
+    src = graph.add_buffer(width=eye_px, height=eye_px, format="rgb24", time_base=Fraction(1, 30))
+    v360 = graph.add("v360", f"input=hequirect:output=flat:h_fov={hfov}:v_fov={vfov:.4f}:w={out_w}:h={out_h}:interp=linear")
+    sink = graph.add("buffersink")
+    src.link_to(v360)
+    v360.link_to(sink)
+    graph.configure()
+    frame = av.VideoFrame.from_ndarray(img, format="rgb24")
+
+    def run_v360():
+        graph.push(frame)
+        return graph.pull()
+
+    v360_ms = _timeit(run_v360, 20)
+    ff = run_v360().to_ndarray(format="rgb24")
+
+    pano = np.zeros((eye_px, 2 * eye_px, 3), np.uint8)  # e2p wants a full 360 panorama
+    pano[:, eye_px // 2: eye_px // 2 + eye_px] = img
+    e2p = lambda: py360convert.e2p(pano, fov_deg=(hfov, vfov), u_deg=0, v_deg=0, out_hw=(out_h, out_w), mode="bilinear")
+    e2p_ms = _timeit(e2p, 3)
+    ref = e2p()
+
+    def agree(a: np.ndarray, b: np.ndarray) -> dict:
+        ga, gb = (cv2.cvtColor(x.astype(np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32) for x in (a, b))
+        (dx, dy), _ = cv2.phaseCorrelate(ga, gb, cv2.createHanningWindow((out_w, out_h), cv2.CV_32F))
+        return {"shift_px": [round(dx, 3), round(dy, 3)], "mean_abs_diff": round(float(np.mean(np.abs(ga - gb))), 2)}
+
+    return {"eye": f"{eye_px}x{eye_px}", "view": f"{out_w}x{out_h} {hfov:g} deg", "ours_ms": round(ours_ms, 3),
+            "ours_map_build_ms_once_per_clip": round(build_ms, 1), "v360_ms": round(v360_ms, 3),
+            "py360convert_ms": round(e2p_ms, 2), "speedup_vs_v360": round(v360_ms / ours_ms, 1),
+            "speedup_vs_py360convert": round(e2p_ms / ours_ms, 1), "agreement_vs_v360": agree(ours, ff),
+            "agreement_vs_py360convert": agree(ours, ref)}
+
+
+def _decode_only(media: str, start: float, end: float) -> float:
+    import av
+
+    t0 = time.perf_counter()
+    with av.open(media) as c:
+        s = c.streams.video[0]
+        s.thread_type = "AUTO"
+        c.seek(int(start / s.time_base), stream=s, backward=True)
+        for f in c.decode(s):
+            if f.time is not None and f.time >= end:
+                break
+    return time.perf_counter() - t0
+
+
+def stage_vs_decode(media: str, clip_s: float | None = None) -> dict:
+    from stereourban.config import RectifyConfig
+    from stereourban.stages.rectify import plan_clips, rectify_clip
+    from stereourban.video.probe import probe
+
+    p = probe(media).to_dict()
+    plans, _ = plan_clips("bench", p["duration_s"], p["fps"], clip_s or p["duration_s"], 1.0, 10.0)
+    plan = plans[0]
+    decode = min(_decode_only(media, plan.start_s, plan.end_s) for _ in range(2))
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        figs = rectify_clip(media, p, plan, RectifyConfig(), Path(d), 0.063, False)
+        wall = time.perf_counter() - t0
+    return {"source": f"{p['width']}x{p['height']} @ {p['fps']:g} fps", "clip_s": round(plan.end_s - plan.start_s, 2),
+            "frames_out": figs["frames"], "decode_only_s": round(decode, 2), "rectify_s": round(wall, 2),
+            "ratio": round(wall / decode, 2), "estimate_s": figs["estimate_seconds"],
+            "misalignment_deg": figs["misalignment"]["euler_xyz_deg"]}
+
+
+def make_uhd_source(src: Path, out: Path, seconds: float = 6.0) -> Path:
+    """YouTube-like 3840x2160 side-by-side (1920x2160 eyes) from a 960x1080-eye sample video."""
+    import av
+
+    from stereourban.video import spherical
+    from stereourban.video.io import H264Writer
+    from stereourban.workspace import atomic_path
+
+    if out.is_file():
+        return out
+    with av.open(str(src)) as c, atomic_path(out) as tmp:
+        s = c.streams.video[0]
+        fps = float(s.average_rate)
+        with H264Writer(tmp, 3840, 2160, fps, crf=18, preset="ultrafast", gop=int(2 * fps)) as w:
+            for f in c.decode(s):
+                if f.time >= seconds:
+                    break
+                w.write(cv2.resize(f.to_ndarray(format="rgb24"), (3840, 2160), interpolation=cv2.INTER_LINEAR))
+        spherical.inject(tmp, "sbs", (0.0, 0.0, 0.25, 0.25))
+    return out
+
+
+_RSS = """
+import json, resource, sys, tempfile
+from pathlib import Path
+from stereourban.config import RectifyConfig
+from stereourban.stages.rectify import plan_clips, rectify_clip
+from stereourban.video.probe import probe
+p = probe(sys.argv[1]).to_dict()
+plans, _ = plan_clips("m", p["duration_s"], p["fps"], float(sys.argv[2]), 1.0, 10.0)
+with tempfile.TemporaryDirectory() as d:
+    rectify_clip(sys.argv[1], p, plans[0], RectifyConfig(), Path(d), 0.063, False)
+print(json.dumps(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+"""
+
+
+def memory_vs_length(media: str, lengths=(3.0, 12.0)) -> dict:
+    out = {}
+    for L in lengths:
+        r = subprocess.run([sys.executable, "-c", _RSS, media, str(L)], capture_output=True, text=True, check=True)
+        out[f"peak_rss_mb_{L:g}s"] = round(json.loads(r.stdout.strip().splitlines()[-1]), 1)
+    vals = list(out.values())
+    out["ratio_long_over_short"] = round(vals[-1] / vals[0], 3)
+    return out

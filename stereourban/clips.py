@@ -1,0 +1,58 @@
+"""Rectified clips as the rectify stage writes them, and a reader for later stages.
+
+``W/clips/<clip_id>/``:
+
+- ``rectified.mp4``: H.264 (yuv420p, CRF ``rectify.crf``, default 12: near-lossless luma),
+  each frame the left and right rectified views side by side (2W x H); frame i of the file
+  is the i-th sampled frame, whatever its nominal rate says.
+- ``frames.json``: ``frame_index`` (source video frame numbers) and ``timestamp_s``
+  (= frame_index / source fps: the source clock), one entry per frame of rectified.mp4.
+- ``calib.json``: intrinsics ``K`` (fx, fy, cx, cy; OpenCV pixel centres), size, ``baseline_m``,
+  the right lens's estimated rotation (``misalignment``), the residual vertical disparity,
+  the source layout and field of view, the clip's span on the source clock.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+
+@dataclass
+class RectifiedClip:
+    root: Path
+
+    @property
+    def video(self) -> Path:
+        return self.root / "rectified.mp4"
+
+    @property
+    def calib(self) -> dict:
+        return json.loads((self.root / "calib.json").read_text())
+
+    @property
+    def frames(self) -> dict:
+        return json.loads((self.root / "frames.json").read_text())
+
+    def exists(self) -> bool:
+        return all((self.root / n).is_file() for n in ("rectified.mp4", "calib.json", "frames.json"))
+
+    def pairs(self, gray: bool = False) -> Iterator[tuple[int, float, np.ndarray, np.ndarray]]:
+        """Yield (source frame index, timestamp_s, left, right), decoding once, in order."""
+        import av
+
+        fr = self.frames
+        idx, ts = fr["frame_index"], fr["timestamp_s"]
+        with av.open(str(self.video)) as c:
+            s = c.streams.video[0]
+            s.thread_type = "AUTO"
+            for i, frame in enumerate(c.decode(s)):
+                if i >= len(idx):
+                    break
+                img = frame.to_ndarray(format="gray" if gray else "rgb24")
+                w = img.shape[1] // 2
+                yield idx[i], ts[i], img[:, :w], img[:, w:]

@@ -1,0 +1,297 @@
+"""Stage 3, rectify: cut each probed video into clips and write rectified pinhole stereo pairs.
+
+Per clip (default 60 s, within the manifest's start_s/end_s):
+
+1. Misalignment: decode the clip's keyframes only (cheap: no full decode), match the eyes
+   by sub-pixel Lucas-Kanade, fit the right lens's rotation to the epipolar geometry
+   (``geometry/rectify.py``). More frames are seek-decoded if the clip has few keyframes.
+2. Maps: one remap table per eye and plane, straight from the source eye to the pinhole view.
+3. One sequential decode of the clip; the frames nearest the sample times (default 10 Hz)
+   are remapped from their YUV planes and encoded as they come (memory stays flat).
+   Frame numbers come from presentation timestamps, so a dropped frame never shifts time.
+4. Residual vertical disparity of matched features on rectified pairs; above the threshold
+   the clip fails with the figures.
+
+Outputs: ``W/clips/<clip_id>/`` as documented in ``clips.py``; ``--preview`` adds
+``preview.png`` (pair with horizontal epipolar lines) and ``anaglyph.png``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..clips import RectifiedClip
+from ..executor import Filtered, ItemFailed, Outcome, Stage, StageContext, Task
+from ..geometry.camera import Equirect, Pinhole
+from ..geometry.rectify import (build_map, equirect_rays_at, estimate_misalignment, match_eyes,
+                                required_fov_deg, vertical_residual)
+from ..ledger import DONE, FAILED, Entry, Ledger
+from ..manifest import Source
+from ..video.probe import eye_rects
+from ..workspace import Workspace, atomic_dir, atomic_write_json, read_json
+
+DEFAULT_BASELINE_M = 0.063
+
+
+@dataclass(frozen=True)
+class ClipPlan:
+    clip_id: str
+    start_s: float
+    end_s: float
+    frame_index: list[int]
+
+
+def plan_clips(video_id: str, duration_s: float, fps: float, clip_s: float, min_clip_s: float, rate_hz: float,
+               start_s: float | None = None, end_s: float | None = None) -> tuple[list[ClipPlan], list[str]]:
+    """Clips of ``clip_s`` seconds over [start_s, end_s); a remainder shorter than ``min_clip_s``
+    joins the previous clip. Returns the plans and notes on what was left out."""
+    a = max(0.0, start_s or 0.0)
+    b = min(duration_s, end_s if end_s is not None else duration_s)
+    notes = []
+    if end_s is not None and end_s > duration_s + 1e-6:
+        notes.append(f"end_s {end_s} is past the end of the video ({duration_s:.2f} s)")
+    if b - a < min_clip_s:
+        return [], notes + [f"span {a:.2f}-{b:.2f} s is shorter than rectify.min_clip_s ({min_clip_s} s)"]
+    edges = list(np.arange(a, b, clip_s)) + [b]
+    if len(edges) > 2 and edges[-1] - edges[-2] < min_clip_s:
+        edges.pop(-2)
+    n_frames = int(math.floor(duration_s * fps + 1e-6))
+    plans = []
+    for k, (s, e) in enumerate(zip(edges[:-1], edges[1:])):
+        times = np.arange(s, e - 1e-9, 1.0 / rate_hz)
+        idx = sorted({min(int(round(t * fps)), n_frames - 1) for t in times})
+        plans.append(ClipPlan(f"{video_id}-c{k:03d}", float(s), float(e), idx))
+    return plans, notes
+
+
+def _tasks(sources: list[Source], ws: Workspace, ledger: Ledger) -> list[Task]:
+    return [Task(s.video_id, s.video_id, "video", {"source": s.to_row()})
+            for s in sources if ledger.status("probe", s.video_id) == DONE]
+
+
+def _complete(task: Task, ws: Workspace, entry: Entry) -> bool:
+    if entry.status != DONE:
+        return True
+    return all(RectifiedClip(ws.clip_dir(c)).exists() for c in entry.figures.get("clips_done", []))
+
+
+def _plane(frame, i: int) -> np.ndarray:
+    """Zero-copy view of plane i of a decoded frame (its rows may be padded)."""
+    p = frame.planes[i]
+    return np.frombuffer(p, np.uint8).reshape(p.height, p.line_size)[:, : p.width]
+
+
+def _yuv(frame):
+    if frame.format.name not in ("yuv420p", "yuvj420p"):
+        frame = frame.reformat(format="yuv420p")  # 10-bit, 4:2:2 or 4:4:4 sources
+    return frame
+
+
+def _gray_eyes(frame, rects) -> tuple[np.ndarray, np.ndarray]:
+    y = _plane(_yuv(frame), 0)
+    (lx, ly, lw, lh), (rx, ry, rw, rh) = rects
+    return np.ascontiguousarray(y[ly:ly + lh, lx:lx + lw]), np.ascontiguousarray(y[ry:ry + rh, rx:rx + rw])
+
+
+def _estimation_frames(path: str, start_s: float, end_s: float, want: int, minimum: int):
+    """Keyframes inside the clip (decoding nothing else), topped up by seeks if too few."""
+    import av
+
+    frames = []
+    with av.open(path) as c:
+        s = c.streams.video[0]
+        s.codec_context.skip_frame = "NONKEY"
+        c.seek(int(start_s / s.time_base), stream=s, backward=True)
+        for f in c.decode(s):
+            if f.time is None or f.time < start_s - 1e-6:
+                continue
+            if f.time >= end_s:
+                break
+            frames.append(f)
+    if len(frames) > want:
+        frames = [frames[int(i)] for i in np.linspace(0, len(frames) - 1, want)]
+    if len(frames) < minimum:
+        have = {round(f.time, 3) for f in frames}
+        with av.open(path) as c:
+            s = c.streams.video[0]
+            for t in np.linspace(start_s, end_s, minimum + 2)[1:-1]:
+                c.seek(int(t / s.time_base), stream=s, backward=True)
+                for f in c.decode(s):
+                    if f.time is not None and f.time >= t - 1e-6:
+                        if round(f.time, 3) not in have:
+                            frames.append(f)
+                            have.add(round(f.time, 3))
+                        break
+    return frames
+
+
+def _preview(clip_dir, left: np.ndarray, right: np.ndarray) -> None:
+    import cv2
+
+    pair = np.concatenate([left, right], axis=1).copy()
+    for y in range(20, pair.shape[0], 40):
+        cv2.line(pair, (0, y), (pair.shape[1] - 1, y), (0, 255, 0), 1)
+    cv2.imwrite(str(clip_dir / "preview.png"), cv2.cvtColor(pair, cv2.COLOR_RGB2BGR))
+    gl, gr = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (left, right))
+    anaglyph = np.stack([gl, gr, gr], axis=-1)  # red = left, cyan = right
+    cv2.imwrite(str(clip_dir / "anaglyph.png"), cv2.cvtColor(anaglyph, cv2.COLOR_RGB2BGR))
+
+
+def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline_m: float, preview: bool) -> dict:
+    """Rectify one clip into ``out_dir`` (a fresh folder). Returns the clip's figures."""
+    import av
+
+    from ..video.io import BackgroundWriter, H264Writer
+
+    eye = Equirect(probe["eye_width"], probe["eye_height"], probe["eye_hfov_deg"], probe["eye_vfov_deg"])
+    pin = Pinhole.from_hfov(cfg.width, cfg.height, cfg.hfov_deg)
+    need_h, need_v = required_fov_deg(pin)
+    if need_h + 1.0 > eye.hfov_deg / 2 or need_v + 1.0 > eye.vfov_deg / 2:
+        raise ItemFailed(f"a {cfg.hfov_deg:g} deg view ({2 * need_h:.0f}x{2 * need_v:.0f} deg with corners) does not "
+                         f"fit in the eye's {eye.hfov_deg:g}x{eye.vfov_deg:g} deg field of view")
+    rects = eye_rects(probe["layout"], probe["width"], probe["height"])
+    t0 = time.perf_counter()
+
+    # 1. the right lens's rotation
+    if cfg.estimate_misalignment:
+        dl, dr = [], []
+        est = _estimation_frames(media, plan.start_s, plan.end_s, cfg.estimate_frames, cfg.min_estimate_frames)
+        for f in est:
+            gl, gr = _gray_eyes(f, rects)
+            pl, pr = match_eyes(gl, gr, max_points=cfg.estimate_points)
+            dl.append(equirect_rays_at(eye, pl))
+            dr.append(equirect_rays_at(eye, pr))
+        try:
+            mis = estimate_misalignment(np.concatenate(dl), np.concatenate(dr), 0.3 / eye.px_per_rad_x)
+        except ValueError as e:
+            raise ItemFailed(f"cannot estimate the lens misalignment: {e}") from None
+        R = mis.R
+        mis_fig = {"euler_xyz_deg": [round(float(v), 4) for v in mis.euler_xyz_deg], "matches": mis.matches,
+                   "inliers": mis.inliers, "frames": len(est), "epipolar_residual_deg": round(mis.residual_deg_median, 5)}
+    else:
+        R = np.eye(3)
+        mis_fig = {"euler_xyz_deg": [0.0, 0.0, 0.0], "estimated": False}
+    t_est = time.perf_counter() - t0
+
+    # 2. maps: luma at full size, chroma at half size, each straight from the source eye
+    (lx, ly, _, _), (rx, ry, _, _) = rects
+    maps = {
+        "left": [build_map(eye, pin, np.eye(3), (lx, ly)), build_map(eye, pin, np.eye(3), (lx, ly), 2)],
+        "right": [build_map(eye, pin, R.T, (rx, ry)), build_map(eye, pin, R.T, (rx, ry), 2)],
+    }
+
+    # 3. one sequential pass
+    W, H = pin.width, pin.height
+    wanted = set(plan.frame_index)
+    fps = probe["fps"]
+    written_idx, residual_dy = [], []
+    check_every = max(1, len(plan.frame_index) // cfg.residual_frames)
+    out = np.empty((H * 3 // 2, 2 * W), np.uint8)  # yuv420p layout PyAV expects: Y, then U, then V rows
+    first_pair = None
+    encoder = H264Writer(out_dir / "rectified.mp4", 2 * W, H, cfg.rate_hz, crf=cfg.crf, preset=cfg.preset)
+    with BackgroundWriter(encoder) as writer, av.open(media) as c:
+        s = c.streams.video[0]
+        s.thread_type = "AUTO"
+        c.seek(int(plan.start_s / s.time_base), stream=s, backward=True)
+        frames = c.decode(s)
+        while True:
+            try:
+                frame = next(frames)
+            except StopIteration:
+                break
+            except av.error.FFmpegError as e:
+                at = f"{(written_idx[-1] + 1) / fps:.2f}" if written_idx else f"{plan.start_s:.2f}"
+                raise ItemFailed(f"decode error after {at} s: {e}") from None
+            if frame.time is None:
+                continue
+            idx = int(round(frame.time * fps))
+            if frame.time >= plan.end_s - 0.5 / fps and idx > max(wanted):
+                break
+            if idx not in wanted:
+                continue
+            f = _yuv(frame)
+            y, u, v = _plane(f, 0), _plane(f, 1), _plane(f, 2)
+            for k, side in enumerate(("left", "right")):
+                my, mc = maps[side]
+                out[:H, k * W:(k + 1) * W] = my.apply(y)
+                cu, cv_ = mc.apply(u), mc.apply(v)
+                # chroma planes (H/2 x W) are stored row-pairs-flattened below the luma rows
+                uq = out[H:H + H // 4].reshape(H // 2, W)
+                vq = out[H + H // 4:].reshape(H // 2, W)
+                uq[:, k * W // 2:(k + 1) * W // 2] = cu
+                vq[:, k * W // 2:(k + 1) * W // 2] = cv_
+            writer.write_yuv420p(out)
+            written_idx.append(idx)
+            if (len(written_idx) - 1) % check_every == 0:
+                residual_dy.append(vertical_residual(out[:H, :W].copy(), out[:H, W:].copy()))
+            if preview and first_pair is None and len(written_idx) > len(plan.frame_index) // 3:
+                first_pair = out.copy()
+    if not written_idx:
+        raise ItemFailed(f"no frame decodes in {plan.start_s:.2f}-{plan.end_s:.2f} s")
+    missing = len(wanted) - len(written_idx)
+    dy = np.concatenate(residual_dy) if residual_dy else np.zeros(0)
+    figures = {
+        "start_s": round(plan.start_s, 4), "end_s": round(plan.end_s, 4), "frames": len(written_idx),
+        "missing_frames": missing, "misalignment": mis_fig,
+        "residual_dy_px": {"median": round(float(np.median(dy)), 4) if dy.size else None,
+                           "p90": round(float(np.percentile(dy, 90)), 4) if dy.size else None, "matches": int(dy.size)},
+        "seconds": round(time.perf_counter() - t0, 3), "estimate_seconds": round(t_est, 3),
+    }
+    atomic_write_json(out_dir / "frames.json", {
+        "frame_index": written_idx, "timestamp_s": [i / fps for i in written_idx], "source_fps": fps})
+    atomic_write_json(out_dir / "calib.json", {
+        "K": [pin.fx, pin.fy, pin.cx, pin.cy], "width": W, "height": H, "hfov_deg": cfg.hfov_deg,
+        "baseline_m": baseline_m, "R_right_in_left": R.tolist(), "misalignment": mis_fig,
+        "residual_dy_px": figures["residual_dy_px"], "rate_hz": cfg.rate_hz,
+        "clip": {"start_s": plan.start_s, "end_s": plan.end_s},
+        "source": {k: probe[k] for k in ("layout", "eye_width", "eye_height", "eye_hfov_deg", "eye_vfov_deg", "fps", "width", "height")},
+        "axes": "OpenCV camera axes; rectified frame = left lens frame; baseline along +x",
+    })
+    if missing > cfg.max_missing_frac * len(wanted):
+        gone = sorted(wanted - set(written_idx))
+        raise ItemFailed(f"{missing} of {len(wanted)} sampled frames missing (first at {gone[0] / fps:.2f} s, "
+                         f"last decoded {written_idx[-1] / fps:.2f} s): the source has gaps or stops early", figures)
+    if first_pair is not None:
+        import cv2
+
+        rgb = cv2.cvtColor(first_pair, cv2.COLOR_YUV2RGB_I420)
+        _preview(out_dir, rgb[:, :W], rgb[:, W:])
+    p90 = figures["residual_dy_px"]["p90"]
+    if p90 is None or p90 > cfg.max_residual_dy_px:
+        raise ItemFailed(f"residual vertical disparity p90 {p90} px exceeds rectify.max_residual_dy_px "
+                         f"({cfg.max_residual_dy_px} px) after rectification", figures)
+    return figures
+
+
+def run(task: Task, ctx: StageContext) -> Outcome:
+    ws, cfg = ctx.workspace, ctx.config.rectify
+    src = Source.from_row(task.args["source"])
+    probe = read_json(ws.probe_path(src.video_id))
+    plans, notes = plan_clips(src.video_id, probe["duration_s"], probe["fps"], cfg.clip_s, cfg.min_clip_s,
+                              cfg.rate_hz, src.start_s, src.end_s)
+    if not plans:
+        raise Filtered("; ".join(notes))
+    baseline = src.baseline_m or DEFAULT_BASELINE_M
+    children, done = [], []
+    for plan in plans:
+        final = ws.clip_dir(plan.clip_id)
+        try:
+            with atomic_dir(final) as tmp:
+                figs = rectify_clip(str(ws.media_path(src.video_id)), probe, plan, cfg, tmp, baseline,
+                                    ctx.config.rectify.preview)
+            children.append((plan.clip_id, DONE, "", figs))
+            done.append(plan.clip_id)
+        except ItemFailed as e:
+            children.append((plan.clip_id, FAILED, e.reason, e.figures))
+    failed = [c for c in children if c[1] == FAILED]
+    figures = {"clips": len(plans), "clips_done": done, "notes": notes, "baseline_m": baseline}
+    reason = f"{len(failed)} of {len(plans)} clips failed (first: {failed[0][2]})" if failed else ""
+    return Outcome(FAILED if failed else DONE, reason, figures, children)
+
+
+STAGE = Stage("rectify", "video", _tasks, run, _complete,
+              help="Cut clips and turn each eye into a rectified pinhole view, correcting the lens misalignment.")
