@@ -119,7 +119,41 @@ def stage_vs_decode(media: str, clip_s: float | None = None) -> dict:
             "misalignment_deg": figs["misalignment"]["euler_xyz_deg"]}
 
 
-def make_uhd_source(src: Path, out: Path, seconds: float = 6.0) -> Path:
+def loop_source(src: Path, out: Path, times: int) -> Path:
+    """``src`` played ``times`` times in a row, by remuxing its packets with shifted timestamps
+    (no re-encode: the decode cost per frame is the source's)."""
+    import av
+
+    from stereourban.video import spherical
+    from stereourban.workspace import atomic_path
+
+    if out.is_file():
+        return out
+    with av.open(str(src)) as i, atomic_path(out) as tmp:
+        ist = i.streams.video[0]
+        span = None
+        with av.open(str(tmp), "w", format="mp4") as o:
+            ost = o.add_stream_from_template(ist)
+            for k in range(times):
+                i.seek(0, stream=ist)
+                last = 0
+                for pkt in i.demux(ist):
+                    if pkt.dts is None:
+                        continue
+                    if span is None and k == 0:
+                        last = max(last, pkt.pts + (pkt.duration or 0))
+                    shift = 0 if k == 0 else k * span
+                    pkt.pts += shift
+                    pkt.dts += shift
+                    pkt.stream = ost
+                    o.mux(pkt)
+                if k == 0:
+                    span = last
+        spherical.inject(tmp, "sbs", (0.0, 0.0, 0.25, 0.25))
+    return out
+
+
+def make_uhd_source(src: Path, out: Path, seconds: float = 12.0) -> Path:
     """YouTube-like 3840x2160 side-by-side (1920x2160 eyes) from a 960x1080-eye sample video."""
     import av
 

@@ -80,7 +80,7 @@ def main() -> None:
                           "platform": platform.platform()}}
     from benchmarks import rectify as rb
 
-    report["rectify_per_eye"] = [rb.per_eye(960, 640, 480), rb.per_eye(2880, 960, 720)]
+    report["rectify_per_eye"] = [rb.per_eye(2880, 960, 720), rb.per_eye(1920, 640, 480), rb.per_eye(960, 640, 480)]
     sample = Path(args.sample)
     if not sample.is_file():
         from stereourban.synth.video import SynthConfig, render_video
@@ -90,7 +90,11 @@ def main() -> None:
     report["decode_and_probe"] = bench_decode_and_probe(sample)
     crowd = sample.with_name("crowd-01.mp4")  # 960x1080 eyes: upscaled 2x it is YouTube's 16:9 VR180
     uhd = rb.make_uhd_source(crowd if crowd.is_file() else sample, Path("data/bench/uhd-3840x2160.mp4"))
-    report["rectify_stage"] = [rb.stage_vs_decode(str(sample)), rb.stage_vs_decode(str(uhd))]
+    # at the default clip length (60 s): the sources looped without re-encoding
+    long_sample = rb.loop_source(sample, Path("data/bench/sample-60s.mp4"), 5)
+    long_uhd = rb.loop_source(uhd, Path("data/bench/uhd-60s.mp4"), 5)
+    report["rectify_stage"] = [rb.stage_vs_decode(str(sample)), rb.stage_vs_decode(str(long_sample)),
+                               rb.stage_vs_decode(str(long_uhd))]
     report["rectify_memory"] = rb.memory_vs_length(str(sample))
     report["synth_render"] = bench_render()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

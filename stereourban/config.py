@@ -80,6 +80,41 @@ class RectifyConfig:
 
 
 @dataclass
+class MotionFilterConfig:
+    """The cheap motion check (filters/motion.py). Changing only thresholds re-decides from cache."""
+
+    rate_hz: float = 2.0  # frame pairs per second; a pair spans 1 / rate_hz seconds
+    min_speed_mps: float = 0.5  # median walking speed of a window
+    min_forward: float = 0.5  # median share of the motion along the view direction
+    min_tracked: float = 0.5  # share of frame pairs that must track
+
+
+@dataclass
+class Qwen2VLFilterConfig:
+    """The Qwen2-VL scorer (filters/qwen2vl.py); only runs when "qwen2vl" is in filter.scorers."""
+
+    model: str = "Qwen/Qwen2-VL-2B-Instruct"  # hub id (from the local HF cache) or a local folder
+    dtype: str = "auto"  # auto (bfloat16 on GPU, float32 on CPU), float32, bfloat16, float16
+    device: str = "auto"  # auto, cpu, cuda, cuda:1, ...
+    frames: int = 4  # frames per window, as separate images
+    max_pixels: int = 200704  # per frame, after resizing (256 * 28 * 28)
+    threshold: float = 0.5  # P(yes) to keep a window
+    batch_size: int = 4  # windows per forward pass
+    questions: list[str] = field(default_factory=lambda: ["crossing", "crowd"])  # scenario questions stored too
+
+
+@dataclass
+class FilterConfig:
+    """Which clip windows are egocentric forward walking; the kept spans go on to odometry."""
+
+    window_s: float = 10.0  # decision windows; a remainder under half a window joins the last one
+    scorers: list[str] = field(default_factory=lambda: ["motion"])  # the cascade, in order: motion, qwen2vl
+    min_span_s: float = 10.0  # kept spans shorter than this are dropped (the label horizon is 10 s)
+    motion: MotionFilterConfig = field(default_factory=MotionFilterConfig)
+    qwen2vl: Qwen2VLFilterConfig = field(default_factory=Qwen2VLFilterConfig)
+
+
+@dataclass
 class PipelineConfig:
     """All stages' settings. ``name`` is informational (shown by inspect)."""
 
@@ -88,6 +123,7 @@ class PipelineConfig:
     download: DownloadConfig = field(default_factory=DownloadConfig)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
     rectify: RectifyConfig = field(default_factory=RectifyConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
 
 
 def _type_ok(value: Any, tp: Any) -> bool:

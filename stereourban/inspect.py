@@ -8,7 +8,26 @@ from .ledger import PENDING, Ledger
 from .manifest import ManifestError, load_manifest
 from .workspace import Workspace
 
-KEY_FIGURES = ("bytes", "layout", "eye", "fov_deg", "fps", "duration_s", "stereo_match_ratio", "how")
+KEY_FIGURES = ("bytes", "layout", "eye", "fov_deg", "fps", "duration_s", "stereo_match_ratio", "how", "clips")
+
+
+def clip_figures(figs: dict) -> str:
+    """The few numbers that say whether a clip is good, by stage."""
+    parts = []
+    if "frames" in figs:
+        parts.append(f"frames={figs['frames']}")
+    if "start_s" in figs and "end_s" in figs:
+        parts.append(f"span={figs['start_s']:g}-{figs['end_s']:g}s")
+    dy = figs.get("residual_dy_px") or {}
+    if dy.get("p90") is not None:
+        parts.append(f"dy_p90={dy['p90']:.2f}px")
+    mis = (figs.get("misalignment") or {}).get("euler_xyz_deg")
+    if mis:
+        parts.append("lens=" + ",".join(f"{v:+.2f}" for v in mis) + "deg")
+    for k in ("score", "decision", "segments", "length_m"):
+        if k in figs:
+            parts.append(f"{k}={_fmt(figs[k])}")
+    return " ".join(parts)
 
 
 def workspace_report(ws: Workspace, stage_names: list[str]) -> dict[str, Any]:
@@ -66,7 +85,8 @@ def print_report(report: dict[str, Any], stage_names: list[str]) -> None:
             row = []
             for name in stage_names:
                 st = c["stages"].get(name)
-                row.append(f"[{colour.get(st['status'], 'white')}]{st['status']}[/]" if st else "")
+                row.append(f"[{colour.get(st['status'], 'white')}]{st['status']}[/] {clip_figures(st.get('figures') or {})}"
+                           .strip() if st else "")
                 if st and st.get("reason"):
                     notes.append((c["clip_id"], name, st["status"], st["reason"]))
             table.add_row(f"  {c['clip_id']}", *row)

@@ -35,6 +35,7 @@ from ..video.probe import eye_rects
 from ..workspace import Workspace, atomic_dir, atomic_write_json, read_json
 
 DEFAULT_BASELINE_M = 0.063
+ESTIMATE_PX = 1024  # eyes are matched at most this large for the misalignment fit
 
 
 @dataclass(frozen=True)
@@ -156,17 +157,24 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
     rects = eye_rects(probe["layout"], probe["width"], probe["height"])
     t0 = time.perf_counter()
 
-    # 1. the right lens's rotation
+    # 1. the right lens's rotation, matched on eyes of at most ESTIMATE_PX (sub-pixel LK there is
+    #    still far finer than the 0.05 degrees we need, and big eyes would cost seconds per frame)
     if cfg.estimate_misalignment:
+        import cv2
+
+        scale = min(1.0, ESTIMATE_PX / max(eye.width, eye.height))
+        small = Equirect(int(round(eye.width * scale)), int(round(eye.height * scale)), eye.hfov_deg, eye.vfov_deg)
         dl, dr = [], []
         est = _estimation_frames(media, plan.start_s, plan.end_s, cfg.estimate_frames, cfg.min_estimate_frames)
         for f in est:
             gl, gr = _gray_eyes(f, rects)
+            if scale < 1.0:
+                gl, gr = (cv2.resize(g, (small.width, small.height), interpolation=cv2.INTER_AREA) for g in (gl, gr))
             pl, pr = match_eyes(gl, gr, max_points=cfg.estimate_points)
-            dl.append(equirect_rays_at(eye, pl))
-            dr.append(equirect_rays_at(eye, pr))
+            dl.append(equirect_rays_at(small, pl))
+            dr.append(equirect_rays_at(small, pr))
         try:
-            mis = estimate_misalignment(np.concatenate(dl), np.concatenate(dr), 0.3 / eye.px_per_rad_x)
+            mis = estimate_misalignment(np.concatenate(dl), np.concatenate(dr), 0.3 / small.px_per_rad_x)
         except ValueError as e:
             raise ItemFailed(f"cannot estimate the lens misalignment: {e}") from None
         R = mis.R
@@ -192,7 +200,13 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
     check_every = max(1, len(plan.frame_index) // cfg.residual_frames)
     out = np.empty((H * 3 // 2, 2 * W), np.uint8)  # yuv420p layout PyAV expects: Y, then U, then V rows
     first_pair = None
-    encoder = H264Writer(out_dir / "rectified.mp4", 2 * W, H, cfg.rate_hz, crf=cfg.crf, preset=cfg.preset)
+    # the decoder keeps both cores busy: single-threaded remaps and x264 (on its own thread)
+    # cost a third less CPU than their multi-threaded modes, which here only contend
+    import cv2
+
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    encoder = H264Writer(out_dir / "rectified.mp4", 2 * W, H, cfg.rate_hz, crf=cfg.crf, preset=cfg.preset, threads=1)
     with BackgroundWriter(encoder) as writer, av.open(media) as c:
         s = c.streams.video[0]
         s.thread_type = "AUTO"
@@ -230,6 +244,7 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
                 residual_dy.append(vertical_residual(out[:H, :W].copy(), out[:H, W:].copy()))
             if preview and first_pair is None and len(written_idx) > len(plan.frame_index) // 3:
                 first_pair = out.copy()
+    cv2.setNumThreads(threads)
     if not written_idx:
         raise ItemFailed(f"no frame decodes in {plan.start_s:.2f}-{plan.end_s:.2f} s")
     missing = len(wanted) - len(written_idx)

@@ -14,7 +14,7 @@ class H264Writer:
     """Encode RGB frames to an MP4, frame i at time i / fps (a constant-rate source clock)."""
 
     def __init__(self, path: str | Path, width: int, height: int, fps: float, crf: int = 20,
-                 preset: str = "veryfast", faststart: bool = False, gop: int = 0):
+                 preset: str = "veryfast", faststart: bool = False, gop: int = 0, threads: int = 0):
         import av
 
         self.rate = Fraction(fps).limit_denominator(1001)
@@ -25,6 +25,8 @@ class H264Writer:
         self.stream.options = {"crf": str(crf), "preset": preset}
         if gop:
             self.stream.options["g"] = str(gop)  # keyframe interval (frames)
+        if threads:
+            self.stream.options["threads"] = str(threads)
         self.count = 0
 
     def write(self, rgb: np.ndarray) -> None:
