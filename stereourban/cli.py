@@ -34,13 +34,16 @@ def _fail(msg: str, code: int = 2) -> None:
 
 
 def _prepare(manifest: Path, workspace: Path, config: Optional[Path], executor: str,
-             quiet: bool, preview: bool = False) -> tuple[list[Source], Workspace, PipelineConfig]:
-    """Validate everything before writing anything."""
+             quiet: bool, preview: bool = False, stages: list = ()) -> tuple[list[Source], Workspace, PipelineConfig]:
+    """Validate everything (config, manifest, each stage's setup: models present) before writing anything."""
     if executor != "local":
         _fail(f"--executor {executor!r} is not available in this version; use 'local'")
     try:
         cfg = load_config(config)
         sources = load_manifest(manifest)
+        for stage in stages:
+            if stage.check:
+                stage.check(cfg)
     except (ConfigError, ManifestError) as e:
         _fail(str(e))
     if quiet:
@@ -59,12 +62,12 @@ def _run_stages(names: list[str], manifest: Path, workspace: Path, config: Optio
     from .executor import StageContext, run_stage
     from .stages import get_stage
 
-    sources, ws, cfg = _prepare(manifest, workspace, config, executor, quiet, preview)
+    stages = [get_stage(n) for n in names]
+    sources, ws, cfg = _prepare(manifest, workspace, config, executor, quiet, preview, stages)
     ctx = StageContext(ws, cfg, force)
     failed = 0
-    for name in names:
-        summary = run_stage(get_stage(name), sources, ctx, jobs=jobs or cfg.executor.jobs,
-                            progress=cfg.executor.progress)
+    for stage in stages:
+        summary = run_stage(stage, sources, ctx, jobs=jobs or cfg.executor.jobs, progress=cfg.executor.progress)
         typer.echo(summary.line(), err=True)
         for item, reason in summary.failures:
             typer.echo(f"  failed {item}: {reason}", err=True)
@@ -75,7 +78,7 @@ def _run_stages(names: list[str], manifest: Path, workspace: Path, config: Optio
         raise typer.Exit(1)
 
 
-PreviewOpt = typer.Option(False, "--preview", help="rectify: write preview.png and anaglyph.png per clip.")
+PreviewOpt = typer.Option(False, "--preview", help="Write preview.png and anaglyph.png per clip.")
 
 
 def _stage_command(name: str, help_text: str) -> None:
@@ -84,21 +87,48 @@ def _stage_command(name: str, help_text: str) -> None:
                 quiet: bool = QuietOpt) -> None:
         _run_stages([name], manifest, workspace, config, jobs, force, executor, quiet)
 
-    def with_preview(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config: Optional[Path] = ConfigOpt,
-                     jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: str = ExecutorOpt,
-                     quiet: bool = QuietOpt, preview: bool = PreviewOpt) -> None:
-        _run_stages([name], manifest, workspace, config, jobs, force, executor, quiet, preview)
-
-    fn = with_preview if name == "rectify" else command
-    fn.__doc__ = help_text
-    app.command(name)(fn)
+    command.__doc__ = help_text
+    app.command(name)(command)
 
 
 def _register() -> None:
     from .stages import all_stages
 
     for stage in all_stages():
-        _stage_command(stage.name, stage.help)
+        if stage.name not in ("rectify", "filter"):  # these two have options of their own, below
+            _stage_command(stage.name, stage.help)
+
+
+_register()  # download, probe first in --help: the pipeline's order
+
+
+@app.command("rectify")
+def rectify_cmd(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config: Optional[Path] = ConfigOpt,
+                jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: str = ExecutorOpt,
+                quiet: bool = QuietOpt, preview: bool = PreviewOpt) -> None:
+    """Cut clips and turn each eye into a rectified pinhole view, correcting the lens misalignment."""
+    _run_stages(["rectify"], manifest, workspace, config, jobs, force, executor, quiet, preview)
+
+
+@app.command("filter")
+def filter_cmd(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config: Optional[Path] = ConfigOpt,
+               jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: str = ExecutorOpt,
+               quiet: bool = QuietOpt,
+               calibrate: Optional[Path] = typer.Option(None, "--calibrate", help="labels.csv (clip_id,start_s,end_s,"
+                                                        "walking): print precision/recall per threshold")) -> None:
+    """Keep the windows of egocentric forward walking (motion check, optional Qwen2-VL scorer)."""
+    try:
+        _run_stages(["filter"], manifest, workspace, config, jobs, force, executor, quiet)
+    finally:
+        if calibrate is not None:
+            from .filters.calibrate import CalibrationError, calibrate as run_calibration, print_calibration
+
+            try:
+                report = run_calibration(Workspace(workspace), calibrate)
+            except CalibrationError as e:
+                _fail(str(e))
+            atomic_write_text(Workspace(workspace).root / "filter_calibration.json", json.dumps(report, indent=2))
+            print_calibration(report)
 
 
 @app.command("run")
@@ -120,12 +150,12 @@ def inspect_cmd(workspace: Path = WorkspaceOpt,
 
     if not workspace.is_dir():
         _fail(f"workspace {workspace} does not exist")
-    names = [s.name for s in all_stages()]
-    report = workspace_report(Workspace(workspace), names)
+    stages = [(s.name, s.kind) for s in all_stages()]
+    report = workspace_report(Workspace(workspace), stages)
     if as_json:
         typer.echo(json.dumps(report, indent=2, default=str))
     else:
-        print_report(report, names)
+        print_report(report, stages)
 
 
 def _eye_size(text: str) -> tuple[int, int]:
@@ -199,9 +229,6 @@ def discover_cmd(query: str = typer.Argument(..., help="Search words, e.g. 'VR18
 def version_cmd() -> None:
     """Print the version."""
     typer.echo(__version__)
-
-
-_register()
 
 
 def main() -> None:

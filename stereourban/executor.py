@@ -80,6 +80,7 @@ class Stage:
     run: Callable[[Task, StageContext], Outcome]
     complete: Callable[[Task, Workspace, Entry], bool]
     help: str = ""
+    check: Callable[[PipelineConfig], None] | None = None  # before any item: raise ConfigError on a bad setup
 
 
 @dataclass

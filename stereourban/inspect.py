@@ -24,14 +24,19 @@ def clip_figures(figs: dict) -> str:
     mis = (figs.get("misalignment") or {}).get("euler_xyz_deg")
     if mis:
         parts.append("lens=" + ",".join(f"{v:+.2f}" for v in mis) + "deg")
-    for k in ("score", "decision", "segments", "length_m"):
+    if "windows" in figs and "windows_kept" in figs:
+        parts.append(f"kept={figs['windows_kept']}/{figs['windows']}win {figs.get('kept_s', 0):g}s")
+    if "speed_mps" in figs:
+        parts.append(f"speed={figs['speed_mps']:.2f}m/s")
+    for k in ("score", "segments", "length_m"):
         if k in figs:
             parts.append(f"{k}={_fmt(figs[k])}")
     return " ".join(parts)
 
 
-def workspace_report(ws: Workspace, stage_names: list[str]) -> dict[str, Any]:
-    """Per video: each stage's status, reason and figures; clips nested under their video."""
+def workspace_report(ws: Workspace, stages: list[tuple[str, str]]) -> dict[str, Any]:
+    """Per video: each video stage's status, reason and figures; its clips nested with theirs.
+    ``stages``: (name, kind) in pipeline order; counts are per item of that kind."""
     videos: dict[str, dict[str, Any]] = {}
     snapshot = ws.root / "manifest.csv"
     if snapshot.is_file():
@@ -52,48 +57,54 @@ def workspace_report(ws: Workspace, stage_names: list[str]) -> dict[str, Any]:
                     v["stages"][e.stage] = rec
     counts: dict[str, dict[str, int]] = {}
     for v in videos.values():
-        for name in stage_names:
-            st = v["stages"].setdefault(name, {"status": PENDING})
-            counts.setdefault(name, {}).setdefault(st["status"], 0)
-            counts[name][st["status"]] += 1
         v["clips"] = list(v["clips"].values())
+        for name, kind in stages:
+            items = [v] if kind == "video" else v["clips"]
+            for it in items:
+                st = it["stages"].setdefault(name, {"status": PENDING})
+                counts.setdefault(name, {}).setdefault(st["status"], 0)
+                counts[name][st["status"]] += 1
     return {"workspace": str(ws.root), "videos": list(videos.values()), "counts": counts}
 
 
-def print_report(report: dict[str, Any], stage_names: list[str]) -> None:
+SYMBOL = {"done": "[green]done[/]", "filtered": "[yellow]filtered[/]", "failed": "[red]FAILED[/]", "pending": "[dim]-[/]"}
+
+
+def print_report(report: dict[str, Any], stages: list[tuple[str, str]]) -> None:
+    """A table: one row per video and per clip, a status per stage, then the latest figures."""
     from rich.console import Console
     from rich.table import Table
 
-    console = Console()
+    console = Console(width=None if Console().is_terminal else 160)
     table = Table(title=f"workspace {report['workspace']}", show_lines=False)
-    table.add_column("video / clip", style="bold")
-    for name in stage_names:
-        table.add_column(name)
-    colour = {"done": "green", "filtered": "yellow", "failed": "red", "pending": "dim"}
+    table.add_column("video / clip", style="bold", no_wrap=True)
+    for name, _ in stages:
+        table.add_column(name, no_wrap=True)
+    table.add_column("figures")
     notes = []
     for v in report["videos"]:
-        cells = []
-        for name in stage_names:
-            st = v["stages"].get(name, {"status": PENDING})
-            figs = st.get("figures") or {}
-            extra = " ".join(f"{k}={_fmt(figs[k])}" for k in KEY_FIGURES if k in figs)
-            cells.append(f"[{colour.get(st['status'], 'white')}]{st['status']}[/] {extra}".strip())
-            if st.get("reason"):
-                notes.append((v["video_id"], name, st["status"], st["reason"]))
-        table.add_row(v["video_id"], *cells)
-        for c in v["clips"]:
-            row = []
-            for name in stage_names:
-                st = c["stages"].get(name)
-                row.append(f"[{colour.get(st['status'], 'white')}]{st['status']}[/] {clip_figures(st.get('figures') or {})}"
-                           .strip() if st else "")
-                if st and st.get("reason"):
-                    notes.append((c["clip_id"], name, st["status"], st["reason"]))
-            table.add_row(f"  {c['clip_id']}", *row)
+        rows = [(v["video_id"], v["stages"], "video")] + [(f"  {c['clip_id']}", c["stages"], "clip") for c in v["clips"]]
+        for label, sts, kind in rows:
+            cells, latest, merged = [], {}, {}
+            for name, skind in stages:
+                if name not in sts and skind != kind:
+                    cells.append("")  # e.g. a video-level stage on a clip row
+                    continue
+                st = sts.get(name, {"status": PENDING})
+                cells.append(SYMBOL.get(st["status"], st["status"]))
+                if st["status"] != PENDING:
+                    latest = st.get("figures") or {}
+                    merged.update(latest)
+                if st.get("reason"):
+                    notes.append((label.strip(), name, st["status"], st["reason"]))
+            figs = clip_figures(merged) if kind == "clip" else " ".join(
+                f"{k}={_fmt(latest[k])}" for k in KEY_FIGURES if k in latest)
+            table.add_row(label, *cells, figs)
     console.print(table)
+    colour = {"filtered": "yellow", "failed": "red"}
     for item, stage, status, reason in notes:
         console.print(f"[{colour.get(status, 'white')}]{item} {stage} {status}:[/] {reason}", highlight=False)
-    totals = ", ".join(f"{n}: " + " ".join(f"{k} {v}" for k, v in sorted(c.items())) for n, c in report["counts"].items())
+    totals = "; ".join(f"{n}: " + ", ".join(f"{v} {k}" for k, v in sorted(c.items())) for n, c in report["counts"].items())
     console.print(totals, highlight=False)
 
 
@@ -103,4 +114,3 @@ def _fmt(v: Any) -> str:
     if isinstance(v, int) and v > 10_000:
         return f"{v / 1e6:.1f}MB"
     return str(v)
-

@@ -49,6 +49,9 @@ def pair_motion(l0: np.ndarray, r0: np.ndarray, l1: np.ndarray, K: np.ndarray, b
     if pts is None or len(pts) < 20:
         return none
     pts = pts.astype(np.float32)
+    # the two lenses never expose alike, and LK reads a brightness gain as motion: match first
+    r0f = r0.astype(np.float32)
+    r0 = np.clip((r0f - r0f.mean()) / max(float(r0f.std()), 1e-3) * float(l0.std()) + float(l0.mean()), 0, 255).astype(np.uint8)
     pr, ok_s = _track(l0, r0, pts)
     p0 = pts.reshape(-1, 2)
     disp = p0[:, 0] - pr[:, 0]
@@ -89,8 +92,8 @@ def decide(summary: dict, min_speed: float, min_forward: float, min_tracked: flo
         return False, f"motion unknown: only {100 * summary.get('tracked_share', 0):.0f}% of frame pairs tracked"
     v, f, turn = summary["speed_mps"], summary["forward"], summary["turn_dps"]
     if v < min_speed:
-        what = "turning in place" if turn > 15 else "standing or looking around"
-        return False, f"{what}: median speed {v:.2f} m/s < {min_speed:g} m/s (turn {turn:.0f} deg/s)"
+        what = "standing, looking around or turning in place" if turn > 10 else "standing still"
+        return False, f"{what}: median speed {v:.2f} m/s < {min_speed:g} m/s (turning {turn:.0f} deg/s)"
     if f < min_forward:
         return False, f"not walking forward: forward share {f:.2f} < {min_forward:g} at {v:.2f} m/s"
     return True, f"walking forward at {v:.2f} m/s (forward share {f:.2f})"
