@@ -7,6 +7,9 @@ alternatives and the decode floor in the same run, as JSON (benchmarks/report.js
 - rectify_stage: the whole stage on a clip vs a decode-only pass of the same clip (target
   <= 1.3x), on the sample (1920x960) and on a YouTube-like 3840x2160 source.
 - rectify_memory: peak RSS for a 3 s and a 12 s clip (flat: no clip held in memory).
+- odometry: stereo VO frames/s (alone and with decoding; target >= 30 at 640x480) and its
+  accuracy against ground truth (evo, SE(3)), with and without bundle adjustment, on the
+  sample's clips (run `make stages` first).
 - synth: render time per stereo frame and a 10 s / 30 fps clip's wall time.
 - decode/probe: the sample's decode rate and probe's cost relative to it.
 """
@@ -96,6 +99,9 @@ def main() -> None:
     report["rectify_stage"] = [rb.stage_vs_decode(str(sample)), rb.stage_vs_decode(str(long_sample)),
                                rb.stage_vs_decode(str(long_uhd))]
     report["rectify_memory"] = rb.memory_vs_length(str(sample))
+    from benchmarks import odometry as ob
+
+    report["odometry"] = ob.bench()  # needs `make stages` (the sample workspace); empty otherwise
     report["synth_render"] = bench_render()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
@@ -106,6 +112,10 @@ def main() -> None:
         print(f"rectify stage on {e['source']}: {e['rectify_s']} s vs decode-only {e['decode_only_s']} s = {e['ratio']}x")
     m = report["rectify_memory"]
     print(f"rectify memory: {m} (long/short {m['ratio_long_over_short']})")
+    for o in report["odometry"]:
+        print(f"odometry {o['clip']} (BA {'on' if o['bundle_adjustment'] else 'off'}): {o['vo_fps']} frames/s VO, "
+              f"{o['with_decode_fps']} with decoding; ATE {o['ate_pct_of_length']}% of {o['path_length_m']:.1f} m, "
+              f"scale error {o['scale_error_pct']}%, RPE {o['rpe_m_per_m']} m/m")
     r, d = report["synth_render"], report["decode_and_probe"]
     print(f"synth: {r['ms_per_stereo_frame_1_process']} ms per 960x960 stereo frame; 10 s clip ~"
           f"{r['projected_10s_30fps_clip_s_2_processes']} s with 2 processes")

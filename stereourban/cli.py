@@ -141,6 +141,44 @@ def run_all(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config
     _run_stages([s.name for s in all_stages()], manifest, workspace, config, jobs, force, executor, quiet, preview)
 
 
+@app.command("evaluate-odometry")
+def evaluate_odometry_cmd(workspace: Path = WorkspaceOpt,
+                          gt: Path = typer.Option(..., "--gt", help="Ground truth: DIR/<video_id>.gt/left.tum "
+                                                  "(synthetic source), DIR/<clip_id>.tum or DIR/<video_id>.tum"),
+                          as_json: bool = typer.Option(False, "--json")) -> None:
+    """ATE/RPE of every trajectory against ground truth (evo; SE(3) and Sim(3)), with plots."""
+    from .ledger import Ledger
+    from .odometry.evaluate import evaluate_tum, find_ground_truth, summary
+    from .stages.odometry import tum_paths
+
+    ws = Workspace(workspace)
+    if not ws.ledger_path.is_file():
+        _fail(f"{workspace} has no ledger: run the pipeline first")
+    rows, missing = [], []
+    with Ledger(ws.ledger_path) as led:
+        clips = [(e.item, e.video_id) for e in led.entries("odometry") if e.status == "done"]
+    for clip_id, video_id in clips:
+        ref = find_ground_truth(gt, video_id, clip_id)
+        if ref is None:
+            missing.append(clip_id)
+            continue
+        for est in tum_paths(ws, clip_id):
+            rows.append(evaluate_tum(est, ref, plot=est.with_suffix(".eval.png")))
+    report = {"trajectories": rows, "mean": summary(rows), "without_ground_truth": missing}
+    atomic_write_text(ws.odometry_dir() / "eval.json", json.dumps(report, indent=2))
+    if as_json:
+        typer.echo(json.dumps(report, indent=2))
+        return
+    for r in rows:
+        typer.echo(f"{Path(r['estimate']).name}: ATE {100 * r['ate_se3_rmse_m']:.2f} cm = "
+                   f"{r['ate_se3_pct_of_length']:.3f}% of {r['path_length_m']:.2f} m (SE3), "
+                   f"scale error {r['scale_error_pct']:.3f}%, RPE {100 * r.get('rpe_m_per_m', float('nan')):.2f} cm/m")
+    if missing:
+        typer.echo(f"no ground truth for: {', '.join(missing)}", err=True)
+    if not rows:
+        _fail("nothing to evaluate", 1)
+
+
 @app.command("inspect")
 def inspect_cmd(workspace: Path = WorkspaceOpt,
                 as_json: bool = typer.Option(False, "--json", help="One JSON object on stdout.")) -> None:

@@ -115,6 +115,25 @@ class FilterConfig:
 
 
 @dataclass
+class OdometryConfig:
+    """Metric trajectories of the kept spans (stages/odometry.py, odometry/stereo_vo.py)."""
+
+    method: str = "stereo-vo"
+    min_segment_s: float = 10.0  # shorter tracked segments are dropped (the label horizon)
+    black_max_mean: float = 8.0  # a left view darker than this (mean, 8-bit) is no data: the segment ends
+    frozen_max_diff: float = 0.3  # mean |difference| to the previous frame below this: frozen video, ends
+    features: int = 800  # target number of tracked features, spread over an 8 x 6 grid
+    min_disparity_px: float = 1.0  # stereo points nearer than f * B / this only
+    pnp_reproj_px: float = 1.5  # RANSAC inlier threshold
+    min_inliers: int = 30  # fewer PnP inliers: tracking lost, the segment ends
+    min_inlier_ratio: float = 0.3
+    keyframe_every: int = 4  # frames between keyframes (at most)
+    keyframe_min_tracked: int = 250  # or when fewer tracks are left
+    bundle_adjustment: bool = False  # windowed stereo BA of the recent keyframes (see README: off by default)
+    ba_window: int = 6
+
+
+@dataclass
 class PipelineConfig:
     """All stages' settings. ``name`` is informational (shown by inspect)."""
 
@@ -124,6 +143,7 @@ class PipelineConfig:
     probe: ProbeConfig = field(default_factory=ProbeConfig)
     rectify: RectifyConfig = field(default_factory=RectifyConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
 
 
 def _type_ok(value: Any, tp: Any) -> bool:

@@ -107,3 +107,19 @@ def test_synth_command_renders_with_ground_truth(tmp_path):
     assert (rig["frame_width"], rig["frame_height"], rig["frames"]) == (128, 72, 5)
     r = cli("synth", tmp_path, "--preset", "jog", "--quiet")
     assert r.returncode == 2 and "unknown preset 'jog'" in r.stderr
+
+
+def test_a_404_through_yt_dlp_fails_only_its_row_and_sets_the_exit_status(tmp_path, render):
+    from httpserver import MediaServer
+
+    www = tmp_path / "www"
+    www.mkdir()
+    shutil.copyfile(render("sbs"), www / "walk.mp4")
+    with MediaServer(www) as srv:
+        m = tmp_path / "m.csv"
+        m.write_text(f"video_id,url\nok,{srv.url}/walk.mp4\ngone,{srv.url}/gone.mp4\n")
+        r = cli("download", "--manifest", m, "--workspace", tmp_path / "ws", "--quiet")
+    assert r.returncode == 1
+    assert "download: 1 done, 0 filtered, 1 failed" in r.stderr and "failed gone: yt-dlp:" in r.stderr
+    assert "HTTP Error 404" in r.stderr
+    assert (tmp_path / "ws" / "videos" / "ok" / "source.media").read_bytes() == (www / "walk.mp4").read_bytes()

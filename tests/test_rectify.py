@@ -85,6 +85,17 @@ def _gt_points(mp4, frame):
 
 def test_world_points_land_on_one_row_at_disparity_f_b_over_z(misaligned):
     mp4, ctx, _ = misaligned
+    _assert_rows_and_disparity(mp4, ctx)
+
+
+def test_rows_and_disparity_without_misalignment(tmp_path, render):
+    mp4 = render("rect0", eye_width=640, eye_height=640, seconds=2.0, misalignment_deg=[0, 0, 0], gop_s=1.0)
+    ctx = ctx_for(tmp_path)
+    run_pipeline(ctx, mp4)
+    _assert_rows_and_disparity(mp4, ctx)
+
+
+def _assert_rows_and_disparity(mp4, ctx):
     clip = RectifiedClip(ctx.workspace.clip_dir("v-c000"))
     cal = clip.calib
     fx, fy, cx, cy = cal["K"]

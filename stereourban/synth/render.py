@@ -9,7 +9,6 @@ markings, directional sun plus ambient light, and distance haze. Returns RGB and
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 

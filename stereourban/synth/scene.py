@@ -171,7 +171,7 @@ def build_scene(seed: int, side_y: float, length: float, side_length: float, ped
     ]
 
     peds = []
-    for i in range(pedestrians):
+    for _ in range(pedestrians):
         r = rng.random()
         if r < 0.55:  # along the main street sidewalks, both directions
             x = float(rng.choice([-7.0, -5.2, walker_x - 1.0, walker_x + 1.3]))

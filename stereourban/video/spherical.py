@@ -184,7 +184,7 @@ def inject(path: str | Path, stereo: str, bounds: tuple[float, float, float, flo
     extra = build_boxes(stereo, bounds)
     typ, start, hdr, size = entry[-1]
     insert_at = start + size
-    for t, s, h, z in entry:
+    for _, s, h, z in entry:
         if h != 8:
             raise ValueError(f"{path}: 64-bit box sizes on the metadata path are not supported")
         struct.pack_into(">I", data, s, z + len(extra))

@@ -1,0 +1,154 @@
+"""Stage 5, odometry: metric trajectories of the filter's kept spans from the rectified pairs.
+
+Each kept span is tracked by the stereo VO (odometry/stereo_vo.py). A segment ends where
+tracking is lost, or at a black or frozen frame (no data: motion is never invented across
+it); tracking restarts in a new world frame at the next good frame. Segments shorter than
+``min_segment_s`` are dropped with the reason.
+
+Outputs (contract): ``W/odometry/<clip_id>.tum`` when the clip was tracked throughout as one
+segment, else ``<clip_id>.1.tum``, ``<clip_id>.2.tum``, ... each in its own world frame (its
+first left camera): camera-to-world, OpenCV axes, metres, source-clock timestamps. Beside
+them ``<clip_id>.quality.csv``: per frame the segment, tracked features, PnP inliers, inlier
+ratio, median reprojection error (px), keyframe flag, and why a segment ended.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+
+import numpy as np
+
+from ..clips import RectifiedClip
+from ..config import ConfigError, PipelineConfig
+from ..executor import Filtered, Outcome, Stage, StageContext, Task
+from ..geometry.poses import write_tum
+from ..ledger import DONE, Entry, Ledger
+from ..manifest import Source
+from ..odometry.stereo_vo import StereoVO, VOSettings
+from ..workspace import Workspace, atomic_write_text, read_json
+
+METHODS = ("stereo-vo",)
+
+
+def tum_paths(ws: Workspace, clip_id: str) -> list:
+    d = ws.odometry_dir()
+    return sorted(d.glob(f"{clip_id}.tum")) + sorted(d.glob(f"{clip_id}.[0-9]*.tum"),
+                                                       key=lambda p: int(p.name.split(".")[-2]))
+
+
+def _tasks(sources: list[Source], ws: Workspace, ledger: Ledger) -> list[Task]:
+    wanted = {s.video_id for s in sources}
+    return [Task(e.item, e.video_id, "clip") for e in ledger.entries("filter")
+            if e.kind == "clip" and e.status == DONE and e.video_id in wanted]
+
+
+def _complete(task: Task, ws: Workspace, entry: Entry) -> bool:
+    return entry.status != DONE or (bool(tum_paths(ws, task.item)) and len(tum_paths(ws, task.item)) == entry.figures.get("segments"))
+
+
+def _check(cfg: PipelineConfig) -> None:
+    if cfg.odometry.method not in METHODS:
+        raise ConfigError(f"odometry.method {cfg.odometry.method!r} is not available (choose from {', '.join(METHODS)})")
+
+
+def vo_settings(cfg) -> VOSettings:
+    return VOSettings(features=cfg.features, min_disparity_px=cfg.min_disparity_px, pnp_reproj_px=cfg.pnp_reproj_px,
+                      min_inliers=cfg.min_inliers, min_inlier_ratio=cfg.min_inlier_ratio,
+                      keyframe_every=cfg.keyframe_every, keyframe_min_tracked=cfg.keyframe_min_tracked,
+                      ba=cfg.bundle_adjustment, ba_window=cfg.ba_window)
+
+
+def track_clip(clip: RectifiedClip, spans: list[list[float]], cfg) -> tuple[list[dict], list[dict]]:
+    """Segments (timestamps, poses, end reason) and per-frame quality rows for the kept spans."""
+    cal = clip.calib
+    fx, fy, cx, cy = cal["K"]
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    settings = vo_settings(cfg)
+    segments: list[dict] = []
+    quality: list[dict] = []
+    vo, times, prev = None, [], None
+
+    def close(reason: str) -> None:
+        nonlocal vo, times
+        if vo is not None and times:
+            segments.append({"t": np.array(times), "poses": vo.poses_wc()[: len(times)], "end": reason})
+        vo, times = None, []
+
+    span_of = lambda t: next((k for k, (a, b) in enumerate(spans) if a - 1e-6 <= t < b), None)
+    current_span = None
+    for _, t, left, right in clip.pairs(gray=True):
+        k = span_of(t)
+        if k is None:
+            if vo is not None:
+                close(f"end of kept span at {t:.2f} s")
+            prev = left
+            continue
+        if k != current_span:
+            close(f"end of kept span at {t:.2f} s")
+            current_span = k
+        mean = float(left.mean())
+        frozen = prev is not None and float(np.mean(np.abs(left.astype(np.int16) - prev.astype(np.int16)))) < cfg.frozen_max_diff
+        prev = left
+        if mean < cfg.black_max_mean or frozen:
+            why = f"{'black' if mean < cfg.black_max_mean else 'frozen'} frame at {t:.2f} s"
+            close(why)
+            quality.append({"timestamp_s": t, "segment": 0, "tracked": 0, "inliers": 0, "inlier_ratio": 0.0,
+                            "reproj_px": float("nan"), "keyframe": 0, "event": why})
+            continue
+        if vo is None:
+            vo = StereoVO(K, cal["baseline_m"], settings)
+        res = vo.process(left, right)
+        if not res.ok:
+            close(f"{res.reason} at {t:.2f} s")
+            quality.append({"timestamp_s": t, "segment": 0, "tracked": res.tracked, "inliers": res.inliers,
+                            "inlier_ratio": 0.0, "reproj_px": float("nan"), "keyframe": 0, "event": res.reason})
+            continue
+        times.append(t)
+        quality.append({"timestamp_s": t, "segment": len(segments) + 1, "tracked": res.tracked, "inliers": res.inliers,
+                        "inlier_ratio": round(res.inliers / max(res.tracked, 1), 4), "reproj_px": round(res.reproj_px, 4),
+                        "keyframe": int(res.keyframe), "event": ""})
+    close("end of clip")
+    return segments, quality
+
+
+def run(task: Task, ctx: StageContext) -> Outcome:
+    ws, cfg = ctx.workspace, ctx.config.odometry
+    clip = RectifiedClip(ws.clip_dir(task.item))
+    spans = read_json(clip.root / "filter.json")["spans"]
+    t0 = time.perf_counter()
+    segments, quality = track_clip(clip, spans, cfg)
+    seconds = time.perf_counter() - t0
+    long_enough = [s["t"][-1] - s["t"][0] >= cfg.min_segment_s - 1e-6 for s in segments]
+    kept = [s for s, ok in zip(segments, long_enough) if ok]
+    dropped = [f"{s['t'][0]:.2f}-{s['t'][-1]:.2f} s ({s['end']})" for s, ok in zip(segments, long_enough) if not ok]
+    d = ws.odometry_dir()
+    d.mkdir(parents=True, exist_ok=True)
+    old = set(tum_paths(ws, task.item))
+    names = [f"{task.item}.tum"] if len(kept) == 1 and len(segments) == 1 else \
+        [f"{task.item}.{i + 1}.tum" for i in range(len(kept))]
+    for name, seg in zip(names, kept):
+        write_tum(d / name, seg["t"], seg["poses"])
+    for p in old - {d / n for n in names}:
+        p.unlink()  # stale segments of an earlier run
+    buf = io.StringIO()
+    cols = ["timestamp_s", "segment", "tracked", "inliers", "inlier_ratio", "reproj_px", "keyframe", "event"]
+    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
+    w.writeheader()
+    w.writerows(quality)
+    atomic_write_text(d / f"{task.item}.quality.csv", buf.getvalue())
+    lengths = [float(np.linalg.norm(np.diff(s["poses"][:, :3, 3], axis=0), axis=1).sum()) for s in kept]
+    ok_rows = [q for q in quality if q["segment"]]
+    figures = {"segments": len(kept), "frames": sum(len(s["t"]) for s in kept), "length_m": round(sum(lengths), 3),
+               "dropped": dropped, "ends": [s["end"] for s in segments], "fps": round(len(ok_rows) / max(seconds, 1e-6), 1),
+               "median_inliers": float(np.median([q["inliers"] for q in ok_rows])) if ok_rows else 0.0,
+               "median_reproj_px": float(np.nanmedian([q["reproj_px"] for q in ok_rows])) if ok_rows else None}
+    if not kept:
+        raise Filtered(f"no tracked segment of {cfg.min_segment_s:g} s: " + ("; ".join(dropped) or "nothing tracked"),
+                       figures)
+    return Outcome(figures=figures)
+
+
+STAGE = Stage("odometry", "clip", _tasks, run, _complete,
+              help="Metric trajectories of the kept spans by stereo visual odometry (TUM files).", check=_check)
