@@ -42,9 +42,14 @@ def evaluate_tum(est_path: Path, gt_path: Path, plot: Path | None = None) -> dic
            "sim3_scale": float(scale), "scale_error_pct": abs(float(scale) - 1.0) * 100}
     out["ate_se3_pct_of_length"] = 100 * out["ate_se3_rmse_m"] / max(length, 1e-9)
     if length > 1.5:
+        from evo.core.filters import FilterException
+
         rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=1.0, delta_unit=Unit.meters, all_pairs=True)
-        rpe.process_data((ref, se3))
-        out["rpe_m_per_m"] = float(rpe.get_statistic(metrics.StatisticsType.rmse))
+        try:
+            rpe.process_data((ref, se3))
+            out["rpe_m_per_m"] = float(rpe.get_statistic(metrics.StatisticsType.rmse))
+        except FilterException:  # too few poses a metre apart
+            pass
     if plot is not None:
         _plot(ref, se3, plot, out)
     return out
