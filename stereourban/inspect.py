@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from .ledger import PENDING, Ledger
+from .ledger import FAILED, FILTERED, PENDING, Ledger
+
+UPSTREAM = "upstream"  # an earlier stage filtered or failed the item: it will not run
 from .manifest import ManifestError, load_manifest
 from .workspace import Workspace
 
@@ -58,16 +60,24 @@ def workspace_report(ws: Workspace, stages: list[tuple[str, str]]) -> dict[str, 
     counts: dict[str, dict[str, int]] = {}
     for v in videos.values():
         v["clips"] = list(v["clips"].values())
+        video_stopped = False
         for name, kind in stages:
             items = [v] if kind == "video" else v["clips"]
             for it in items:
-                st = it["stages"].setdefault(name, {"status": PENDING})
+                st = it["stages"].get(name)
+                if st is None:
+                    # an item an earlier stage filtered or failed never reaches this one: not pending
+                    stopped = video_stopped or any(x.get("status") in (FILTERED, FAILED) for x in it["stages"].values())
+                    st = it["stages"][name] = {"status": UPSTREAM if stopped else PENDING}
                 counts.setdefault(name, {}).setdefault(st["status"], 0)
                 counts[name][st["status"]] += 1
+            if kind == "video" and v["stages"].get(name, {}).get("status") in (FILTERED, FAILED):
+                video_stopped = True
     return {"workspace": str(ws.root), "videos": list(videos.values()), "counts": counts}
 
 
-SYMBOL = {"done": "[green]done[/]", "filtered": "[yellow]filtered[/]", "failed": "[red]FAILED[/]", "pending": "[dim]-[/]"}
+SYMBOL = {"done": "[green]done[/]", "filtered": "[yellow]filtered[/]", "failed": "[red]FAILED[/]", "pending": "[dim]pending[/]",
+          UPSTREAM: "[dim]-[/]"}
 
 
 def print_report(report: dict[str, Any], stages: list[tuple[str, str]]) -> None:

@@ -73,8 +73,8 @@ def test_run_records_every_item_and_exits_nonzero_only_for_failures(tmp_path, mi
     assert v["empty"]["probe"]["status"] == "failed" and "empty file (0 bytes)" in v["empty"]["probe"]["reason"]
     assert v["garbage"]["probe"]["status"] == "failed" and "not a readable media file" in v["garbage"]["probe"]["reason"]
     assert v["missing"]["download"]["status"] == "failed" and "local file not found" in v["missing"]["download"]["reason"]
-    assert v["missing"]["probe"]["status"] == "pending"
-    assert rep["counts"]["probe"] == {"done": 2, "filtered": 1, "failed": 2, "pending": 1}
+    assert v["missing"]["probe"]["status"] == "upstream"  # download failed: probe will not run
+    assert rep["counts"]["probe"] == {"done": 2, "filtered": 1, "failed": 2, "upstream": 1}
     assert (ws / "config.toml").is_file() and (ws / "videos" / "good" / "probe.json").is_file()
 
     # the human view names the reasons
