@@ -17,7 +17,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-LK = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+from ..video.image import match_brightness, track_lk
+
 
 
 @dataclass(frozen=True)
@@ -28,13 +29,6 @@ class PairMotion:
     forward: float | None
     turn_dps: float | None
     inliers: int
-
-
-def _track(a: np.ndarray, b: np.ndarray, pts: np.ndarray, fb_px: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
-    nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, pts, None, **LK)
-    back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, None, **LK)
-    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - pts).reshape(-1, 2), axis=1) < fb_px)
-    return nxt.reshape(-1, 2), ok
 
 
 def pair_motion(l0: np.ndarray, r0: np.ndarray, l1: np.ndarray, K: np.ndarray, baseline_m: float, dt: float,
@@ -49,14 +43,11 @@ def pair_motion(l0: np.ndarray, r0: np.ndarray, l1: np.ndarray, K: np.ndarray, b
     if pts is None or len(pts) < 20:
         return none
     pts = pts.astype(np.float32)
-    # the two lenses never expose alike, and LK reads a brightness gain as motion: match first
-    r0f = r0.astype(np.float32)
-    r0 = np.clip((r0f - r0f.mean()) / max(float(r0f.std()), 1e-3) * float(l0.std()) + float(l0.mean()), 0, 255).astype(np.uint8)
-    pr, ok_s = _track(l0, r0, pts)
+    pr, ok_s = track_lk(l0, match_brightness(r0, l0), pts)
     p0 = pts.reshape(-1, 2)
     disp = p0[:, 0] - pr[:, 0]
     ok_s &= (np.abs(p0[:, 1] - pr[:, 1]) < 1.0) & (disp > fx * baseline_m / max_depth_m)
-    p1, ok_t = _track(l0, l1, pts)
+    p1, ok_t = track_lk(l0, l1, pts)
     ok = ok_s & ok_t
     if ok.sum() < 12:
         return none

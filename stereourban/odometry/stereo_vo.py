@@ -19,9 +19,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..geometry.poses import invert_pose as _inv
+from ..video.image import match_brightness, track_lk as _lk
 from .ba import bundle_adjust
 
-LK = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
 
 
 @dataclass
@@ -57,31 +58,6 @@ class _Keyframe:
     uv_l: np.ndarray
     uv_r: np.ndarray
     has_r: np.ndarray
-
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
-
-
-def match_brightness(src: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    """``src`` with ``ref``'s mean and contrast: the lenses expose differently, LK reads gain as motion."""
-    s = src.astype(np.float32)
-    return np.clip((s - s.mean()) / max(float(s.std()), 1e-3) * float(ref.std()) + float(ref.mean()), 0, 255).astype(np.uint8)
-
-
-def _lk(a: np.ndarray, b: np.ndarray, pts: np.ndarray, guess: np.ndarray | None = None, fb_px: float = 0.5):
-    p = pts.reshape(-1, 1, 2).astype(np.float32)
-    if guess is not None:
-        nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p, guess.reshape(-1, 1, 2).astype(np.float32).copy(),
-                                              flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **LK)
-    else:
-        nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p, None, **LK)
-    back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, None, **LK)
-    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - p).reshape(-1, 2), axis=1) < fb_px)
-    return nxt.reshape(-1, 2), ok
 
 
 class StereoVO:
