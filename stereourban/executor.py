@@ -178,15 +178,24 @@ def run_stage(stage: Stage, sources: list[Source], ctx: StageContext, *, jobs: i
                 record(_execute(stage, task, ctx))
         else:
             # spawn, not fork: workers may load torch/OpenCV thread pools
-            with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+            ctx_mp = mp.get_context("spawn")
+            suspects: list[Task] = []
+            with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx_mp) as pool:
                 futures = {pool.submit(_execute, stage, t, ctx): t for t in todo}
                 for fut in cf.as_completed(futures):
-                    task = futures[fut]
                     try:
-                        res = fut.result()
-                    except Exception as e:  # the worker process died (killed, out of memory, crash)
+                        record(fut.result())
+                    except Exception:  # a worker died; the pool fails every task still in it
+                        suspects.append(futures[fut])
+            # a dead worker takes the whole pool down: rerun each task it caught alone, so that
+            # only the one that really kills its process is recorded as failed
+            for task in suspects:
+                with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx_mp) as solo:
+                    try:
+                        res = solo.submit(_execute, stage, task, ctx).result()
+                    except Exception as e:  # it dies on its own too: the culprit
                         res = _Result(task, Outcome(FAILED, f"worker process died: {type(e).__name__}: {e}"),
                                       time.time(), 0.0)
-                    record(res)
+                record(res)
         bar.close()
     return summary

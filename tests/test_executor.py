@@ -58,14 +58,13 @@ def test_failure_isolation_skip_and_force(tmp_path):
 
 def test_process_pool_records_a_dead_worker_and_finishes_the_rest(tmp_path):
     c = ctx(tmp_path)
-    s = run_stage(stagekit.STAGE, sources("ok", "die", "ok", "fail"), c, jobs=2, progress=False)
+    s = run_stage(stagekit.STAGE, sources("ok", "die", "ok", "fail", "ok"), c, jobs=2, progress=False)
     st = statuses(c)
+    # the dead worker takes the pool down, but only the item that kills its process is blamed
     assert st["v1"][0] == "failed" and "worker process died" in st["v1"][1]
-    assert s.failed >= 2
-    # the dead worker may take queued items down with it: a re-run finishes them
-    run_stage(stagekit.STAGE, sources("ok", "die", "ok", "fail"), c, jobs=2, progress=False)
-    st = statuses(c)
-    assert st["v0"][0] == "done" and st["v2"][0] == "done"
+    assert st["v0"][0] == st["v2"][0] == st["v4"][0] == "done"
+    assert st["v3"] == ("failed", "told to fail", 1)
+    assert (s.done, s.failed) == (3, 2)
 
 
 def test_kill_9_mid_write_leaves_no_output_and_rerun_completes(tmp_path):
