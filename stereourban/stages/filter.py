@@ -5,7 +5,7 @@ a cascade: ``motion`` (stereo PnP speed and direction, filters/motion.py) on eve
 then ``qwen2vl`` (filters/qwen2vl.py) on the windows still kept, which also answers the
 scenario questions (crossing, crowd) for the labels. A window is kept when every scorer
 keeps it; consecutive kept windows form spans, and spans of at least ``min_span_s`` go on
-to odometry. The rectified clip is decoded once for all scorers.
+to odometry. The rectified clip is decoded at most once for all scorers.
 
 Scores are cached in ``W/clips/<clip_id>/scores/<scorer>.json`` under a key of the settings
 that change them (not the thresholds), so changing a threshold re-decides without
@@ -117,8 +117,9 @@ def _nearest(times: np.ndarray, t: float) -> int:
     return int(np.argmin(np.abs(times - t)))
 
 
-def score_clip(clip: RectifiedClip, cfg, title: str, caption: str, windows: list[tuple[float, float]]) -> dict[str, Any]:
-    """Run (or load) every scorer of the cascade; returns per-window records with decisions."""
+def score_clip(clip: RectifiedClip, cfg, title: str, caption: str, windows: list[tuple[float, float]]) -> list[dict[str, Any]]:
+    """Run (or load) every scorer of the cascade; returns per-window records with decisions.
+    The clip is decoded at most once, for every scorer that has something left to score."""
     fr = clip.frames
     times = np.asarray(fr["timestamp_s"], float)
     cal = clip.calib
@@ -144,7 +145,18 @@ def score_clip(clip: RectifiedClip, cfg, title: str, caption: str, windows: list
             "questions": ["walking", *q.questions], "title": title, "caption": caption}
     qcache = (_cache(scores_dir / "qwen2vl.json", qkey) or {"key": qkey, "windows": {}}) if "qwen2vl" in cfg.scorers else None
 
-    gray, colour = _decode(clip, {i for p in pair_idx for i in p}, set()) if pair_idx else ({}, {})
+    # the frames the VLM would need for every window it has no cached score for: which of them it
+    # scores depends on the motion decisions below, but decoding them now keeps it to one pass
+    qwen_frames: dict[tuple[float, float], list[int]] = {}
+    if qcache is not None:
+        from ..filters.qwen2vl import frames_for_window
+
+        qwen_frames = {(r["start_s"], r["end_s"]): [_nearest(times, t) for t in
+                                                    frames_for_window(r["start_s"], r["end_s"], q.frames)]
+                       for r in recs if f"{r['start_s']}-{r['end_s']}" not in qcache["windows"]}
+    gray_at = {i for p in pair_idx for i in p}
+    colour_at = {i for v in qwen_frames.values() for i in v}
+    gray, colour = _decode(clip, gray_at, colour_at) if gray_at or colour_at else ({}, {})
     if "motion" in cfg.scorers:
         if mcache is None:
             pairs = [motion.pair_motion(gray[a][0], gray[a][1], gray[b][0], K, cal["baseline_m"],
@@ -164,13 +176,10 @@ def score_clip(clip: RectifiedClip, cfg, title: str, caption: str, windows: list
         elif name == "qwen2vl":
             todo = [r for r in recs if r["keep"] and f"{r['start_s']}-{r['end_s']}" not in qcache["windows"]]
             if todo:
-                from ..filters.qwen2vl import frames_for_window, get_scorer
+                from ..filters.qwen2vl import get_scorer
 
                 scorer = get_scorer(q.model, q.device, q.dtype, q.max_pixels)
-                want = {id(r): [_nearest(times, t) for t in frames_for_window(r["start_s"], r["end_s"], q.frames)]
-                        for r in todo}
-                _, colour = _decode(clip, set(), {i for v in want.values() for i in v})
-                batch = [([colour[i] for i in want[id(r)]], title, caption) for r in todo]
+                batch = [([colour[i] for i in qwen_frames[(r["start_s"], r["end_s"])]], title, caption) for r in todo]
                 answers = {qn: scorer.score(batch, qn, q.batch_size) for qn in ["walking", *q.questions]}
                 for k, r in enumerate(todo):
                     qcache["windows"][f"{r['start_s']}-{r['end_s']}"] = {qn: round(v[k], 6) for qn, v in answers.items()}
@@ -182,7 +191,7 @@ def score_clip(clip: RectifiedClip, cfg, title: str, caption: str, windows: list
                 r["scores"]["qwen2vl"] = got
                 if r["keep"] and got["walking"] < q.threshold:
                     r["keep"], r["reason"] = False, f"qwen2vl: P(walking) {got['walking']:.2f} < {q.threshold:g}"
-    return {"windows": recs}
+    return recs
 
 
 def run(task: Task, ctx: StageContext) -> Outcome:
@@ -191,8 +200,7 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     fr = clip.frames
     rate = clip.calib["rate_hz"]
     windows = plan_windows(fr["timestamp_s"][0], fr["timestamp_s"][-1] + 1.0 / rate, cfg.window_s)
-    result = score_clip(clip, cfg, task.args.get("title", ""), task.args.get("caption", ""), windows)
-    recs = result["windows"]
+    recs = score_clip(clip, cfg, task.args.get("title", ""), task.args.get("caption", ""), windows)
     spans, short = merge_spans(recs, cfg.min_span_s)
     kept_s = sum(b - a for a, b in spans)
     speeds = [r["scores"]["motion"].get("speed_mps") for r in recs if "motion" in r["scores"]]

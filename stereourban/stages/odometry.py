@@ -45,7 +45,7 @@ def _tasks(sources: list[Source], ws: Workspace, ledger: Ledger) -> list[Task]:
 
 
 def _complete(task: Task, ws: Workspace, entry: Entry) -> bool:
-    return entry.status != DONE or (bool(tum_paths(ws, task.item)) and len(tum_paths(ws, task.item)) == entry.figures.get("segments"))
+    return entry.status != DONE or len(tum_paths(ws, task.item)) == entry.figures.get("segments")  # >= 1 when done
 
 
 def _check(cfg: PipelineConfig) -> None:

@@ -22,6 +22,7 @@ import math
 import time
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from ..clips import RectifiedClip
@@ -131,8 +132,6 @@ def _estimation_frames(path: str, start_s: float, end_s: float, want: int, minim
 
 
 def _preview(clip_dir, left: np.ndarray, right: np.ndarray) -> None:
-    import cv2
-
     pair = np.concatenate([left, right], axis=1).copy()
     for y in range(20, pair.shape[0], 40):
         cv2.line(pair, (0, y), (pair.shape[1] - 1, y), (0, 255, 0), 1)
@@ -160,8 +159,6 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
     # 1. the right lens's rotation, matched on eyes of at most ESTIMATE_PX (sub-pixel LK there is
     #    still far finer than the 0.05 degrees we need, and big eyes would cost seconds per frame)
     if cfg.estimate_misalignment:
-        import cv2
-
         scale = min(1.0, ESTIMATE_PX / max(eye.width, eye.height))
         small = Equirect(int(round(eye.width * scale)), int(round(eye.height * scale)), eye.hfov_deg, eye.vfov_deg)
         dl, dr = [], []
@@ -202,49 +199,50 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
     first_pair = None
     # the decoder keeps both cores busy: single-threaded remaps and x264 (on its own thread)
     # cost a third less CPU than their multi-threaded modes, which here only contend
-    import cv2
-
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
+    last_wanted = max(wanted)
     encoder = H264Writer(out_dir / "rectified.mp4", 2 * W, H, cfg.rate_hz, crf=cfg.crf, preset=cfg.preset, threads=1)
-    with BackgroundWriter(encoder) as writer, av.open(media) as c:
-        s = c.streams.video[0]
-        s.thread_type = "AUTO"
-        c.seek(int(plan.start_s / s.time_base), stream=s, backward=True)
-        frames = c.decode(s)
-        while True:
-            try:
-                frame = next(frames)
-            except StopIteration:
-                break
-            except av.error.FFmpegError as e:
-                at = f"{(written_idx[-1] + 1) / fps:.2f}" if written_idx else f"{plan.start_s:.2f}"
-                raise ItemFailed(f"decode error after {at} s: {e}") from None
-            if frame.time is None:
-                continue
-            idx = int(round(frame.time * fps))
-            if frame.time >= plan.end_s - 0.5 / fps and idx > max(wanted):
-                break
-            if idx not in wanted:
-                continue
-            f = _yuv(frame)
-            y, u, v = _plane(f, 0), _plane(f, 1), _plane(f, 2)
-            for k, side in enumerate(("left", "right")):
-                my, mc = maps[side]
-                out[:H, k * W:(k + 1) * W] = my.apply(y)
-                cu, cv_ = mc.apply(u), mc.apply(v)
-                # chroma planes (H/2 x W) are stored row-pairs-flattened below the luma rows
-                uq = out[H:H + H // 4].reshape(H // 2, W)
-                vq = out[H + H // 4:].reshape(H // 2, W)
-                uq[:, k * W // 2:(k + 1) * W // 2] = cu
-                vq[:, k * W // 2:(k + 1) * W // 2] = cv_
-            writer.write_yuv420p(out)
-            written_idx.append(idx)
-            if (len(written_idx) - 1) % check_every == 0:
-                residual_dy.append(vertical_residual(out[:H, :W].copy(), out[:H, W:].copy()))
-            if preview and first_pair is None and len(written_idx) > len(plan.frame_index) // 3:
-                first_pair = out.copy()
-    cv2.setNumThreads(threads)
+    try:
+        with BackgroundWriter(encoder) as writer, av.open(media) as c:
+            s = c.streams.video[0]
+            s.thread_type = "AUTO"
+            c.seek(int(plan.start_s / s.time_base), stream=s, backward=True)
+            frames = c.decode(s)
+            while True:
+                try:
+                    frame = next(frames)
+                except StopIteration:
+                    break
+                except av.error.FFmpegError as e:
+                    at = f"{(written_idx[-1] + 1) / fps:.2f}" if written_idx else f"{plan.start_s:.2f}"
+                    raise ItemFailed(f"decode error after {at} s: {e}") from None
+                if frame.time is None:
+                    continue
+                idx = int(round(frame.time * fps))
+                if frame.time >= plan.end_s - 0.5 / fps and idx > last_wanted:
+                    break
+                if idx not in wanted:
+                    continue
+                f = _yuv(frame)
+                y, u, v = _plane(f, 0), _plane(f, 1), _plane(f, 2)
+                for k, side in enumerate(("left", "right")):
+                    my, mc = maps[side]
+                    out[:H, k * W:(k + 1) * W] = my.apply(y)
+                    cu, cv_ = mc.apply(u), mc.apply(v)
+                    # chroma planes (H/2 x W) are stored row-pairs-flattened below the luma rows
+                    uq = out[H:H + H // 4].reshape(H // 2, W)
+                    vq = out[H + H // 4:].reshape(H // 2, W)
+                    uq[:, k * W // 2:(k + 1) * W // 2] = cu
+                    vq[:, k * W // 2:(k + 1) * W // 2] = cv_
+                writer.write_yuv420p(out)
+                written_idx.append(idx)
+                if (len(written_idx) - 1) % check_every == 0:
+                    residual_dy.append(vertical_residual(out[:H, :W].copy(), out[:H, W:].copy()))
+                if preview and first_pair is None and len(written_idx) > len(plan.frame_index) // 3:
+                    first_pair = out.copy()
+    finally:
+        cv2.setNumThreads(threads)  # after a decode error too: never leave the process single-threaded
     if not written_idx:
         raise ItemFailed(f"no frame decodes in {plan.start_s:.2f}-{plan.end_s:.2f} s")
     missing = len(wanted) - len(written_idx)
@@ -271,8 +269,6 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
         raise ItemFailed(f"{missing} of {len(wanted)} sampled frames missing (first at {gone[0] / fps:.2f} s, "
                          f"last decoded {written_idx[-1] / fps:.2f} s): the source has gaps or stops early", figures)
     if first_pair is not None:
-        import cv2
-
         rgb = cv2.cvtColor(first_pair, cv2.COLOR_YUV2RGB_I420)
         _preview(out_dir, rgb[:, :W], rgb[:, W:])
     p90 = figures["residual_dy_px"]["p90"]
