@@ -180,9 +180,32 @@ def evaluate_odometry_cmd(workspace: Path = WorkspaceOpt,
 
 
 @app.command("inspect")
-def inspect_cmd(workspace: Path = WorkspaceOpt,
+def inspect_cmd(workspace: Optional[Path] = typer.Option(None, "--workspace", "-w", help="A workspace to report on."),
+                shards: Optional[Path] = typer.Option(None, "--shards", help="A shard folder: counts, scenario mix "
+                                                      "and a contact sheet PNG"),
+                sheet: Optional[Path] = typer.Option(None, "--sheet", help="Contact sheet path (default: "
+                                                     "SHARDS/../contact_sheet.png)"),
+                samples: int = typer.Option(8, "--samples", help="Samples on the contact sheet"),
                 as_json: bool = typer.Option(False, "--json", help="One JSON object on stdout.")) -> None:
-    """Per video and clip: each stage's status, reason and key figures."""
+    """Per video and clip: each stage's status, reason and key figures (or, with --shards, what the shards hold)."""
+    if shards is not None:
+        from .dataset.report import contact_sheet, print_shards_report, shards_report
+
+        try:
+            rep = shards_report(shards)
+            if sum(rep["rows"].values()):
+                rep["contact_sheet"] = str(contact_sheet(shards, sheet or shards.parent / "contact_sheet.png", samples))
+        except (FileNotFoundError, ValueError) as e:
+            _fail(str(e))
+        if as_json:
+            typer.echo(json.dumps(rep, indent=2))
+        else:
+            print_shards_report(rep)
+            if rep.get("contact_sheet"):
+                typer.echo(f"contact sheet: {rep['contact_sheet']}")
+        return
+    if workspace is None:
+        _fail("give --workspace W (or --shards DIR)")
     from .inspect import print_report, workspace_report
     from .stages import all_stages
 

@@ -134,6 +134,56 @@ class OdometryConfig:
 
 
 @dataclass
+class PeopleConfig:
+    """The person detector behind the crowd and proximity tags (dataset/people.py)."""
+
+    detector: str = "hog"  # hog (built into OpenCV), torchvision (needs torchvision and local weights)
+    weights: str = ""  # torchvision: a local fasterrcnn_resnet50_fpn state dict; nothing is downloaded
+    hit_threshold: float = 0.0  # HOG SVM margin; higher = fewer, surer detections
+    win_stride: int = 4  # HOG window step, px
+    scale: float = 1.05  # HOG image pyramid step
+    min_score: float = 0.5  # torchvision detection score
+    crowd_min: int = 6  # 'crowd' from this many people (the reference: more than 5)
+    proximity_area_px: float = 40000.0  # 'proximity': a box larger than this at 640x360, scaled with the image
+
+
+@dataclass
+class ShardConfig:
+    """Labels and Parquet shards (stages/shard.py, dataset/)."""
+
+    rate_hz: float = 1.0  # label rate: context frames and waypoints are 1 / rate_hz apart (the paper: 1 Hz)
+    stride_s: float = 0.0  # time between rows; 0 = one label step
+    context: int = 5  # N: context frames and positions (the current one last)
+    horizon: int = 5  # H: future waypoints
+    arrival: str = "time"  # time: the reference code's rule; distance: the paper's text (within r in K steps)
+    arrived_prob: float = 0.3  # time rule: share of arrived targets
+    arrived_steps: list[int] = field(default_factory=lambda: [6, 11])  # time rule: arrived target, steps ahead
+    far_steps: list[int] = field(default_factory=lambda: [11, 50])  # time rule: not arrived, steps ahead (capped)
+    arrive_radius_m: float = 5.0  # distance rule: r
+    arrive_within: int = 5  # distance rule: K
+    target_steps: list[int] = field(default_factory=lambda: [1, 50])  # distance rule: target steps ahead
+    seed: int = 0  # targets and hash splits depend only on (seed, clip, frame) / (seed, video)
+    up: str = "auto"  # gravity estimate: auto (camera down axis, walking direction removed), camera
+    turn_deg: float = 20.0  # 'turn': the H-th waypoint this far off the heading
+    detour_deg: float = 45.0  # 'detour': this much between the H-th waypoint and the target
+    jpeg_quality: int = 90
+    depth: bool = True  # stereo depth maps (SGBM) of the N context frames
+    depth_width: int = 160  # stored depth width (height by aspect)
+    depth_max_m: float = 60.0
+    depth_min_disparity_px: float = 1.0  # smaller disparities are invalid (about 20 m at 6 cm and fx = 320)
+    depth_disparities: int = 64  # SGBM search range, px (multiple of 16)
+    tracks: bool = True  # point tracks over the context window
+    track_grid: list[int] = field(default_factory=lambda: [16, 12])  # columns, rows of the query grid
+    splits: list[float] = field(default_factory=lambda: [0.8, 0.1, 0.1])  # train, val, test by video (hashed)
+    val_videos: list[str] = field(default_factory=list)  # named videos go to val / test whatever the hash says
+    test_videos: list[str] = field(default_factory=list)
+    target_mb: float = 256.0  # shard size
+    row_group_rows: int = 16  # rows per Parquet row group: a random read decodes one group
+    compression_level: int = 3  # zstd level
+    people: PeopleConfig = field(default_factory=PeopleConfig)
+
+
+@dataclass
 class PipelineConfig:
     """All stages' settings. ``name`` is informational (shown by inspect)."""
 
@@ -144,6 +194,7 @@ class PipelineConfig:
     rectify: RectifyConfig = field(default_factory=RectifyConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    shard: ShardConfig = field(default_factory=ShardConfig)
 
 
 def _type_ok(value: Any, tp: Any) -> bool:

@@ -81,6 +81,9 @@ class Stage:
     complete: Callable[[Task, Workspace, Entry], bool]
     help: str = ""
     check: Callable[[PipelineConfig], None] | None = None  # before any item: raise ConfigError on a bad setup
+    # after the items (also when all were skipped): whole-dataset work, e.g. packing shards.
+    # Returns a line for the summary; raising ItemFailed counts as one failure.
+    finalize: Callable[[list[Source], "StageContext"], str] | None = None
 
 
 @dataclass
@@ -91,6 +94,7 @@ class StageSummary:
     failed: int = 0
     skipped: int = 0
     failures: list[tuple[str, str]] = field(default_factory=list)
+    note: str = ""
 
     @property
     def ok(self) -> bool:
@@ -98,7 +102,7 @@ class StageSummary:
 
     def line(self) -> str:
         return (f"{self.stage}: {self.done} done, {self.filtered} filtered, {self.failed} failed, "
-                f"{self.skipped} skipped (already finished)")
+                f"{self.skipped} skipped (already finished)" + (f"; {self.note}" if self.note else ""))
 
 
 @dataclass
@@ -198,4 +202,10 @@ def run_stage(stage: Stage, sources: list[Source], ctx: StageContext, *, jobs: i
                                       time.time(), 0.0)
                 record(res)
         bar.close()
+    if stage.finalize is not None:
+        try:
+            summary.note = stage.finalize(sources, ctx)
+        except ItemFailed as e:
+            summary.failed += 1
+            summary.failures.append((f"{stage.name} (all items)", e.reason))
     return summary

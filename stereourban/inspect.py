@@ -30,7 +30,7 @@ def clip_figures(figs: dict) -> str:
         parts.append(f"kept={figs['windows_kept']}/{figs['windows']}win {figs.get('kept_s', 0):g}s")
     if "speed_mps" in figs:
         parts.append(f"speed={figs['speed_mps']:.2f}m/s")
-    for k in ("segments", "length_m"):
+    for k in ("segments", "length_m", "rows"):
         if k in figs:
             parts.append(f"{k}={_fmt(figs[k])}")
     return " ".join(parts)

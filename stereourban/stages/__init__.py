@@ -6,9 +6,9 @@ from ..executor import Stage
 
 
 def all_stages() -> list[Stage]:
-    from . import download, filter, odometry, probe, rectify
+    from . import download, filter, odometry, probe, rectify, shard
 
-    return [download.STAGE, probe.STAGE, rectify.STAGE, filter.STAGE, odometry.STAGE]
+    return [download.STAGE, probe.STAGE, rectify.STAGE, filter.STAGE, odometry.STAGE, shard.STAGE]
 
 
 def get_stage(name: str) -> Stage:

@@ -9,7 +9,7 @@ import os
 from pathlib import Path
 
 from ..manifest import Source, write_manifest
-from .video import SynthConfig, load_rig, render_video
+from .video import RENDERER_VERSION, SynthConfig, load_rig, render_video
 
 # video_id -> config. Square eyes and YouTube's 16:9 layout (non-square eyes) are both here,
 # with a standing clip the filter must drop and a mono upload probe must refuse.
@@ -32,7 +32,8 @@ def build_sample(out_dir: str | Path, manifest: str | Path, jobs: int = 2, progr
     sources = []
     for vid, cfg in SAMPLE.items():
         mp4, gt = out_dir / f"{vid}.mp4", out_dir / f"{vid}.gt"
-        cached = mp4.is_file() and (gt / "rig.json").is_file() and load_rig(gt)["config"] == dataclasses.asdict(cfg)
+        cached = (mp4.is_file() and (gt / "rig.json").is_file() and load_rig(gt)["config"] == dataclasses.asdict(cfg)
+                  and load_rig(gt).get("renderer") == RENDERER_VERSION)
         if not cached:
             render_video(cfg, out_dir, vid, jobs=jobs, progress=progress)
         rel = os.path.relpath(mp4.resolve(), manifest.resolve().parent)

@@ -3,7 +3,7 @@ shop fronts, a side street, parked cars, poles, planters, and walking pedestrian
 
 World frame: x east, y north, z up (gravity), metres. The main street runs north along +y
 between facades at x = -8 and x = +8; a side street branches east at y = ``side_y``. Every
-solid is an axis-aligned box, so ray casting is a slab test; pedestrians are boxes that move.
+solid is an axis-aligned box, so ray casting is a slab test; pedestrians are jointed boxes that walk.
 Everything is generated from a seed, so a scene can be rebuilt exactly from its config.
 """
 
@@ -47,21 +47,35 @@ class Pedestrian:
     phase: float
 
     def boxes(self, t: float) -> list[Box]:
+        """The body at time ``t``: two swinging legs, torso, two swinging arms, head and hair.
+        Person-like proportions and silhouette (legs apart, arms beside the torso), so that a
+        real person detector (OpenCV's HOG) finds them as it would find people on a street."""
         s = (self.speed * t + self.phase) % self.span
         c = self.start + self.direction * s
         along_x = abs(self.direction[0]) > 0.5
         h = self.height
-        bob = 0.03 * abs(np.sin(np.pi * 1.8 * t + self.phase))
+        gait = 2 * np.pi * self.speed / 1.4 * t + self.phase  # one stride (2 steps) per ~1.4 m
+        bob = 0.02 * abs(np.sin(gait))
+        swing = 0.13 * np.sin(gait)  # feet and hands forward/back along the walking direction
+        sgn = float(np.sign(self.direction[0] if along_x else self.direction[1]))
 
-        def box(hw_along: float, hw_across: float, z0: float, z1: float, mat: str) -> Box:
-            half = np.array([hw_along, hw_across, 0]) if along_x else np.array([hw_across, hw_along, 0])
-            lo = np.array([c[0] - half[0], c[1] - half[1], z0])
-            hi = np.array([c[0] + half[0], c[1] + half[1], z1])
+        def box(along: float, across: float, hw_along: float, hw_across: float, z0: float, z1: float,
+                mat: str) -> Box:
+            a = np.array([along * sgn, across]) if along_x else np.array([across, along * sgn])
+            half = np.array([hw_along, hw_across]) if along_x else np.array([hw_across, hw_along])
+            lo = np.array([c[0] + a[0] - half[0], c[1] + a[1] - half[1], z0])
+            hi = np.array([c[0] + a[0] + half[0], c[1] + a[1] + half[1], z1])
             return Box(lo, hi, mat, mat, offset=self.phase)
 
-        return [box(0.12, 0.17, 0.0, 0.48 * h + bob, self.trousers),
-                box(0.14, 0.23, 0.48 * h + bob, 0.86 * h + bob, self.shirt),
-                box(0.1, 0.1, 0.87 * h + bob, h + bob, "skin")]
+        hip, shoulder = 0.47 * h + bob, 0.81 * h + bob
+        return [box(swing, -0.1, 0.07, 0.065, 0.0, hip, self.trousers),
+                box(-swing, 0.1, 0.07, 0.065, 0.0, hip, self.trousers),
+                box(0.0, 0.0, 0.12, 0.19, hip - 0.04, shoulder, self.shirt),
+                box(-0.8 * swing, -0.245, 0.05, 0.05, hip + 0.02, shoulder - 0.01, self.shirt),
+                box(0.8 * swing, 0.245, 0.05, 0.05, hip + 0.02, shoulder - 0.01, self.shirt),
+                box(0.0, 0.0, 0.045, 0.05, shoulder, shoulder + 0.05, "skin"),
+                box(0.0, 0.0, 0.1, 0.085, shoulder + 0.05, h - 0.02 + bob, "skin"),
+                box(-0.02, 0.0, 0.1, 0.09, h - 0.07 + bob, h + bob, "hair")]
 
 
 @dataclass
@@ -189,6 +203,6 @@ def build_scene(seed: int, side_y: float, length: float, side_length: float, ped
             start = np.array([-STREET_HALF + 1.0 if d[0] > 0 else ROAD_HALF + 0.2, y, 0])
             span = STREET_HALF + ROAD_HALF - 1.2
         peds.append(Pedestrian(start, d, float(rng.uniform(0.9, 1.6)), float(span), float(rng.uniform(1.55, 1.9)),
-                               str(rng.choice(tx.CLOTHES)), str(rng.choice(["metal", "cloth_a", "wood"])),
+                               str(rng.choice(tx.CLOTHES)), str(rng.choice(tx.TROUSERS)),
                                float(rng.uniform(0, span))))
     return Scene(boxes, peds, zones, side_y)

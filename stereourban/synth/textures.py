@@ -108,11 +108,17 @@ MATERIAL_SPECS: dict[str, tuple[str, float, float, tuple[float, float, float]]] 
     "stone": ("gravel", 3.0, 0.9, (1.1, 1.08, 1.02)),
     "concrete": ("grass", 5.0, 0.5, (1.0, 1.0, 1.0)),
     "grass": ("grass", 1.0, 1.0, (0.55, 0.95, 0.45)),
-    "cloth_a": ("coffee", 0.8, 1.0, (0.6, 0.7, 1.1)),
-    "cloth_b": ("chelsea", 0.6, 1.0, (1.1, 0.7, 0.6)),
-    "cloth_c": ("astronaut", 0.7, 1.0, (0.8, 0.8, 0.8)),
-    "cloth_d": ("immunohistochemistry", 0.6, 1.0, (0.9, 1.0, 0.8)),
+    # clothes: woven, mostly plain colours (low contrast), as people wear them
+    "cloth_a": ("grass", 0.5, 0.25, (0.35, 0.42, 0.75)),
+    "cloth_b": ("grass", 0.5, 0.25, (0.85, 0.3, 0.25)),
+    "cloth_c": ("gravel", 0.4, 0.2, (0.92, 0.9, 0.85)),
+    "cloth_d": ("grass", 0.5, 0.25, (0.3, 0.55, 0.35)),
+    "cloth_e": ("gravel", 0.4, 0.2, (0.95, 0.75, 0.3)),
+    "denim": ("gravel", 0.3, 0.3, (0.25, 0.3, 0.5)),
+    "dark": ("gravel", 0.3, 0.2, (0.18, 0.18, 0.2)),
+    "khaki": ("gravel", 0.3, 0.2, (0.65, 0.58, 0.42)),
     "skin": ("moon", 0.5, 0.3, (1.15, 0.9, 0.75)),
+    "hair": ("gravel", 0.2, 0.3, (0.2, 0.14, 0.1)),
     "paint_red": ("coins", 3.0, 0.35, (1.3, 0.35, 0.3)),
     "paint_blue": ("coins", 3.0, 0.35, (0.35, 0.5, 1.2)),
     "paint_grey": ("coins", 3.0, 0.35, (0.9, 0.9, 0.92)),
@@ -139,5 +145,6 @@ def material(name: str) -> Material:
 
 FACADES = ("brick_red", "brick_yellow", "plaster", "stone", "concrete")
 POSTERS = ("poster_a", "poster_b", "poster_c", "poster_d")
-CLOTHES = ("cloth_a", "cloth_b", "cloth_c", "cloth_d")
+CLOTHES = ("cloth_a", "cloth_b", "cloth_c", "cloth_d", "cloth_e")
+TROUSERS = ("denim", "dark", "khaki")
 PAINTS = ("paint_red", "paint_blue", "paint_grey")

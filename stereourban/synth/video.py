@@ -33,6 +33,7 @@ from .render import Renderer
 from .scene import Scene, build_scene
 
 LAYOUTS = ("sbs", "rl", "tb", "mono", "dup")
+RENDERER_VERSION = 2  # bump when the same config renders differently (2: jointed pedestrians, plain clothes)
 PRESETS = ("walk", "crowd", "stand", "straight")
 
 
@@ -224,6 +225,7 @@ def render_video(cfg: SynthConfig, out_dir: str | Path, name: str, jobs: int = 2
             "path_length_m": float(steps.sum()),
             "depth": "range along each ray in metres (float16, inf = sky), left and right eye",
             "config": cfg_dict,
+            "renderer": RENDERER_VERSION,
         })
     return mp4
 
