@@ -10,6 +10,9 @@ alternatives and the decode floor in the same run, as JSON (benchmarks/report.js
 - odometry: stereo VO frames/s (alone and with decoding; target >= 30 at 640x480) and its
   accuracy against ground truth (evo, SE(3)), with and without bundle adjustment, on the
   sample's clips (run `make stages` first).
+- shards: shard writing on the sample's clips (rows/s, MB/s, time shares of decoding, JPEG,
+  depth, tracks, people detection, Parquet) and random-access reading through the PyTorch
+  dataset with 0 and 2 workers (run `make stages` first).
 - synth: render time per stereo frame and a 10 s / 30 fps clip's wall time.
 - decode/probe: the sample's decode rate and probe's cost relative to it.
 """
@@ -102,6 +105,11 @@ def main() -> None:
     from benchmarks import odometry as ob
 
     report["odometry"] = ob.bench()  # needs `make stages` (the sample workspace); empty otherwise
+    from benchmarks import shards as sb
+
+    if Path("data/sample/shards/_dataset.json").is_file():
+        report["shards_write"] = sb.bench_write()
+        report["shards_read"] = sb.bench_read()
     report["synth_render"] = bench_render()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
@@ -116,6 +124,11 @@ def main() -> None:
         print(f"odometry {o['clip']} (BA {'on' if o['bundle_adjustment'] else 'off'}): {o['vo_fps']} frames/s VO, "
               f"{o['with_decode_fps']} with decoding; ATE {o['ate_pct_of_length']}% of {o['path_length_m']:.1f} m, "
               f"scale error {o['scale_error_pct']}%, RPE {o['rpe_m_per_m']} m/m")
+    for c in report.get("shards_write", {}).get("clips", []):
+        print(f"shard writing {c['clip']}: {c['rows']} rows, {c['rows_per_s']} rows/s, {c['mb_per_s']} MB/s, "
+              f"time shares {c['time_share']}")
+    if report.get("shards_read"):
+        print(f"shard reading: {report['shards_read']}")
     r, d = report["synth_render"], report["decode_and_probe"]
     print(f"synth: {r['ms_per_stereo_frame_1_process']} ms per 960x960 stereo frame; 10 s clip ~"
           f"{r['projected_10s_30fps_clip_s_2_processes']} s with 2 processes")

@@ -141,6 +141,78 @@ def run_all(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config
     _run_stages([s.name for s in all_stages()], manifest, workspace, config, jobs, force, executor, quiet, preview)
 
 
+@app.command("train")
+def train_cmd(shards: Path = typer.Option(..., "--shards", help="Shard folder (W/shards)"),
+              out: Path = typer.Option(..., "--out", help="Run folder; an existing run resumes from its last checkpoint"),
+              config: Optional[Path] = typer.Option(None, "--config", "-c", help="Training TOML ([train], [model], preset)"),
+              preset: Optional[str] = typer.Option(None, "--preset", help="stereo4dwalker (default), citywalker, patch, "
+                                                   "patch-depth, mono"),
+              max_steps: Optional[int] = typer.Option(None, "--max-steps"),
+              batch_size: Optional[int] = typer.Option(None, "--batch-size"),
+              device: Optional[str] = typer.Option(None, "--device", help="auto (default), cpu, cuda"),
+              workers: Optional[int] = typer.Option(None, "--workers", help="Data loader worker processes"),
+              quiet: bool = QuietOpt) -> None:
+    """Train the bundled policy on the shards' train split (validation on val), with checkpoints."""
+    from .policy.train import load_train_config, train
+
+    try:
+        tc, mc, name = load_train_config(config, preset)
+        for key, v in (("max_steps", max_steps), ("batch_size", batch_size), ("device", device), ("num_workers", workers)):
+            if v is not None:
+                setattr(tc, key, v)
+        res = train(shards, out, tc, mc, name, progress=not quiet)
+    except (ConfigError, FileNotFoundError) as e:
+        _fail(str(e))
+    typer.echo(json.dumps(res))
+
+
+@app.command("evaluate")
+def evaluate_cmd(checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Policy checkpoint or run folder"),
+                 shards: Path = typer.Option(..., "--shards"),
+                 split: str = typer.Option("test", "--split"),
+                 baselines: str = typer.Option("constant-velocity,straight-to-goal", "--baselines",
+                                               help="Comma-separated training-free baselines ('' for none)"),
+                 compare: list[str] = typer.Option([], "--compare", help="NAME=CHECKPOINT, e.g. citywalker=runs/cw"),
+                 as_json: bool = typer.Option(False, "--json", help="One JSON object: method -> scenario -> metrics"),
+                 predictions: Optional[Path] = typer.Option(None, "--predictions", help="Per-sample predictions (Parquet)"),
+                 device: str = typer.Option("auto", "--device")) -> None:
+    """The paper's table (L2, MAOE, arrival per scenario, Mean, All) for the policy and baselines."""
+    from .policy.evaluate import evaluate
+    from .policy.metrics import format_table
+
+    others = {}
+    for c in compare:
+        if "=" not in c:
+            _fail(f"--compare takes NAME=CHECKPOINT, got {c!r}")
+        k, v = c.split("=", 1)
+        others[k] = v
+    try:
+        res = evaluate(checkpoint, shards, split, [b for b in baselines.split(",") if b], others, predictions, device)
+    except (FileNotFoundError, ValueError) as e:
+        _fail(str(e))
+    if as_json:
+        typer.echo(json.dumps(res))
+    else:
+        typer.echo(format_table(res))
+        if predictions:
+            typer.echo(f"predictions: {predictions}")
+
+
+@app.command("serve")
+def serve_cmd(checkpoint: Path = typer.Option(..., "--checkpoint"), host: str = typer.Option("127.0.0.1", "--host"),
+              port: int = typer.Option(8000, "--port"), device: str = typer.Option("cpu", "--device")) -> None:
+    """Serve the policy over HTTP (FastAPI): POST /predict with frames, positions and a sub-goal."""
+    import uvicorn
+
+    from .policy.serve import create_app
+
+    try:
+        app_ = create_app(checkpoint, device)
+    except (FileNotFoundError, ValueError) as e:
+        _fail(str(e))
+    uvicorn.run(app_, host=host, port=port)
+
+
 @app.command("evaluate-odometry")
 def evaluate_odometry_cmd(workspace: Path = WorkspaceOpt,
                           gt: Path = typer.Option(..., "--gt", help="Ground truth: DIR/<video_id>.gt/left.tum "

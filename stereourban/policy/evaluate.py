@@ -1,0 +1,88 @@
+"""`stereourban evaluate`: the paper's table on a split (default test) for the trained policy,
+any other checkpoints to compare (e.g. a CityWalker-style run), and the training-free baselines,
+all from the same rows and the same metric code."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from ..dataset.loader import ShardDataset, collate
+from ..workspace import atomic_path
+from . import checkpoint
+from .baselines import BASELINES
+from .metrics import per_sample, scenario_table
+from .train import dataset_for, forward, pick_device, to_device
+
+
+def labels(shards: Path, split: str) -> dict[str, Any]:
+    ds = ShardDataset(shards, split, images=False, depth=False, tracks=False)
+    rows = [ds.row(i) for i in range(len(ds))]
+    N, H = ds.context, ds.horizon
+    return {"clip_id": [r["clip_id"] for r in rows], "timestamp_s": [float(r["timestamp_s"]) for r in rows],
+            "past": np.asarray([r["past_xy"] for r in rows], float).reshape(-1, N, 2),
+            "future": np.asarray([r["future_xy"] for r in rows], float).reshape(-1, H, 2),
+            "target": np.asarray([r["target_xy"] for r in rows], float).reshape(-1, 2),
+            "arrived": np.asarray([r["arrived"] for r in rows], bool),
+            "scenarios": [list(r["scenarios"]) for r in rows], "horizon": H}
+
+
+@torch.no_grad()
+def predict(ckpt: str | Path, shards: Path, split: str, device: str = "auto", batch_size: int = 16,
+            backbone: torch.nn.Module | None = None) -> tuple[np.ndarray, np.ndarray]:
+    dev = pick_device(device)
+    model, meta = checkpoint.load(ckpt, str(dev), backbone=backbone)
+    reduce = int(meta["extra"].get("reduce", 0)) or _reduce_for(model, shards)
+    ds = dataset_for(shards, split, model.cfg, reduce)
+    preds, probs = [], []
+    for b in torch.utils.data.DataLoader(ds, batch_size=batch_size, collate_fn=collate):
+        wp, logit = forward(model, to_device(b, dev))
+        preds.append(wp.cpu().numpy()), probs.append(torch.sigmoid(logit).cpu().numpy())
+    H = model.cfg.horizon
+    return (np.concatenate(preds) if preds else np.zeros((0, H, 2)), np.concatenate(probs) if probs else np.zeros(0))
+
+
+def _reduce_for(model, shards: Path) -> int:
+    from ..dataset.shards import read_dataset
+
+    w = (read_dataset(shards).get("image_size") or [640, 480])[0]
+    return max(1, int(round(w / model.cfg.image_size[1])))
+
+
+def evaluate(ckpt: str | Path | None, shards: str | Path, split: str = "test", baselines: list[str] = (),
+             compare: dict[str, str] | None = None, predictions: str | Path | None = None, device: str = "auto",
+             backbone: torch.nn.Module | None = None) -> dict[str, dict]:
+    """method -> scenario table; ``policy`` is ``ckpt``. Writes ``predictions`` (Parquet) for it."""
+    shards = Path(shards)
+    lab = labels(shards, split)
+    if not len(lab["clip_id"]):
+        raise ValueError(f"{shards}: the {split} split has no rows")
+    out: dict[str, dict] = {}
+    runs = ({"policy": ckpt} if ckpt else {}) | dict(compare or {})
+    for name, path in runs.items():
+        pred, prob = predict(path, shards, split, device, backbone=backbone if name == "policy" else None)
+        out[name] = scenario_table(per_sample(pred, lab["future"], prob, lab["arrived"]), lab["scenarios"])
+        if name == "policy" and predictions:
+            write_predictions(predictions, lab, pred, prob)
+    for name in baselines:
+        if name not in BASELINES:
+            raise ValueError(f"unknown baseline {name!r} (choose from {', '.join(BASELINES)})")
+        pred, prob = BASELINES[name](lab["past"], lab["target"], lab["horizon"])
+        out[name] = scenario_table(per_sample(pred, lab["future"], prob, lab["arrived"]), lab["scenarios"])
+    return out
+
+
+def write_predictions(path: str | Path, lab: dict, pred: np.ndarray, prob: np.ndarray) -> None:
+    """One row per sample: clip_id, timestamp_s, pred_xy (list<float32>[2H], the frame of
+    future_xy), arrived_prob (float32)."""
+    table = pa.table({"clip_id": pa.array(lab["clip_id"], pa.string()),
+                      "timestamp_s": pa.array(lab["timestamp_s"], pa.float64()),
+                      "pred_xy": pa.array([p.ravel().tolist() for p in pred.astype(np.float32)], pa.list_(pa.float32())),
+                      "arrived_prob": pa.array(prob.astype(np.float32), pa.float32())})
+    with atomic_path(Path(path)) as tmp:
+        pq.write_table(table, tmp, compression="zstd")

@@ -1,0 +1,233 @@
+"""`stereourban train`: the policy on the shards' train split, validated on the val split.
+
+RUN/ gets ``train.toml`` (the resolved settings), ``model.json`` (the model config),
+``checkpoints/step-NNNNNNN.safetensors`` (weights and optimizer, no pickle; the last
+``keep_checkpoints`` kept), ``metrics.jsonl`` (one line per log or validation) and
+``loss.png``. Running again on the same RUN resumes from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+import torch
+from tqdm import tqdm
+
+from ..config import ConfigError, from_dict
+from ..dataset.loader import GroupedSampler, ShardDataset, collate
+from ..workspace import atomic_write_text
+from . import checkpoint
+from .metrics import per_sample
+from .model import PRESETS, LossWeights, Policy, PolicyConfig, policy_loss
+
+
+@dataclass
+class TrainConfig:
+    max_steps: int = 2000
+    batch_size: int = 16
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    warmup_steps: int = 50  # linear warm-up, then cosine decay to 10 %
+    grad_clip: float = 1.0
+    log_every: int = 10
+    val_every: int = 200
+    ckpt_every: int = 200
+    keep_checkpoints: int = 3
+    num_workers: int = 2
+    reduce: int = 4  # images decoded at 1 / reduce of the stored size (640x480 -> 160x120)
+    seed: int = 0
+    device: str = "auto"  # auto: cuda when available, else cpu
+    loss: LossWeights = field(default_factory=LossWeights)
+
+
+@dataclass
+class TrainFile:
+    """A training TOML: ``preset`` picks the model variant, [model] overrides its fields."""
+
+    preset: str = "stereo4dwalker"  # stereo4dwalker, citywalker, patch, patch-depth, mono
+    train: TrainConfig = field(default_factory=TrainConfig)
+    model: dict = field(default_factory=dict)
+
+
+def load_train_config(path: Path | None, preset: str | None = None) -> tuple[TrainConfig, PolicyConfig, str]:
+    import tomllib
+
+    raw = {}
+    if path is not None:
+        try:
+            raw = tomllib.loads(Path(path).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise ConfigError(f"{path}: {e}") from None
+    model_over = raw.pop("model", {})
+    tf = from_dict(TrainFile, raw, str(path or "<defaults>"))
+    name = preset or tf.preset
+    if name not in PRESETS:
+        raise ConfigError(f"unknown model preset {name!r} (choose from {', '.join(PRESETS)})")
+    mc = from_dict(PolicyConfig, {**PRESETS[name], **model_over}, str(path or "<defaults>"), "model.")
+    return tf.train, mc, name
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def dataset_for(shards: Path, split: str, mc: PolicyConfig, reduce: int) -> ShardDataset:
+    return ShardDataset(shards, split, reduce=reduce, images=True, depth=mc.depth,
+                        tracks=mc.tracks and not mc.cls_only)
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+
+
+def forward(model: Policy, b: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    return model(b["images"], b["past"], b["target"], b.get("depth"), b.get("tracks"), b.get("vis"))
+
+
+def lr_at(step: int, tc: TrainConfig) -> float:
+    if step < tc.warmup_steps:
+        return tc.lr * (step + 1) / tc.warmup_steps
+    p = (step - tc.warmup_steps) / max(1, tc.max_steps - tc.warmup_steps)
+    return tc.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
+
+
+@torch.no_grad()
+def validate(model: Policy, ds: ShardDataset, device: torch.device, batch_size: int, w: LossWeights) -> dict[str, float]:
+    model.eval()
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, collate_fn=collate)
+    losses, preds, trues, probs, labels = [], [], [], [], []
+    for b in loader:
+        b = to_device(b, device)
+        wp, logit = forward(model, b)
+        losses.append(float(policy_loss(wp, logit, b["future"], b["arrived"], w, model.cfg.pos_scale_m)["loss"]) * len(wp))
+        preds.append(wp.cpu().numpy()), trues.append(b["future"].cpu().numpy())
+        probs.append(torch.sigmoid(logit).cpu().numpy()), labels.append(b["arrived"].cpu().numpy())
+    model.train()
+    m = per_sample(np.concatenate(preds), np.concatenate(trues), np.concatenate(probs), np.concatenate(labels))
+    maoe = m["maoe_deg"][np.isfinite(m["maoe_deg"])]
+    return {"val_loss": sum(losses) / len(ds), "val_l2_m": float(m["l2_m"].mean()),
+            "val_maoe_deg": float(maoe.mean()) if len(maoe) else float("nan"),
+            "val_arrival_acc": float(100 * m["arrival_ok"].mean())}
+
+
+def plot_losses(metrics_path: Path, out_png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(x) for x in metrics_path.read_text().splitlines() if x.strip()]
+    tr = [(r["step"], r["loss"]) for r in rows if "loss" in r]
+    va = [(r["step"], r["val_loss"]) for r in rows if "val_loss" in r]
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=110)
+    if tr:
+        ax.plot(*zip(*tr), label="train", lw=1)
+    if va:
+        ax.plot(*zip(*va), "o-", label="val", lw=1.5)
+    ax.set_xlabel("step"), ax.set_ylabel("loss (L_wp + L_arrived + 10 L_dir)"), ax.set_yscale("log")
+    ax.grid(alpha=0.3), ax.legend()
+    fig.tight_layout()
+    fig.savefig(out_png)
+    plt.close(fig)
+
+
+def train(shards: str | Path, run_dir: str | Path, tc: TrainConfig, mc: PolicyConfig, preset: str = "",
+          progress: bool = True, backbone: torch.nn.Module | None = None) -> dict[str, Any]:
+    """Train (or resume) in ``run_dir``; returns the final figures."""
+    shards, run = Path(shards), Path(run_dir)
+    device = pick_device(tc.device)
+    random.seed(tc.seed), np.random.seed(tc.seed), torch.manual_seed(tc.seed)
+    ds = dataset_for(shards, "train", mc, tc.reduce)
+    if len(ds) == 0:
+        raise ConfigError(f"{shards}: the train split has no rows")
+    first = ds[0]
+    mc.image_size = list(first["images"].shape[-2:])
+    mc.context, mc.horizon = ds.context, ds.horizon
+    val = dataset_for(shards, "val", mc, tc.reduce)
+    run.mkdir(parents=True, exist_ok=True)
+    ck_dir = run / "checkpoints"
+    saved_model = run / "model.json"
+    if saved_model.is_file() and json.loads(saved_model.read_text()) != dataclasses.asdict(mc):
+        raise ConfigError(f"{run} holds a run of another model config (see {saved_model}); use a new --out")
+    atomic_write_text(saved_model, json.dumps(dataclasses.asdict(mc), indent=2))
+    atomic_write_text(run / "train.toml", tomli_w.dumps({"preset": preset, "shards": str(shards),
+                                                         "train": dataclasses.asdict(tc)}))
+    model = Policy(mc, backbone=backbone).to(device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
+    step = 0
+    latest = sorted(ck_dir.glob("step-*.safetensors"))
+    if latest:
+        m, meta = checkpoint.load(latest[-1], str(device), backbone=backbone)
+        model.load_state_dict(m.state_dict())
+        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=tc.lr, weight_decay=tc.weight_decay)
+        checkpoint.load_optimizer(latest[-1], opt)
+        step = meta["step"]
+    metrics_path = run / "metrics.jsonl"
+    sampler = GroupedSampler(ds, seed=tc.seed)
+    loader = torch.utils.data.DataLoader(ds, batch_size=tc.batch_size, sampler=sampler, num_workers=tc.num_workers,
+                                         collate_fn=collate, drop_last=len(ds) >= tc.batch_size,
+                                         persistent_workers=False)
+    per_epoch = max(1, len(loader))
+    bar = tqdm(total=tc.max_steps, initial=step, desc="train", unit="step", file=sys.stderr, disable=not progress,
+               dynamic_ncols=True)
+    model.train()
+    log = open(metrics_path, "a")
+    t_last, seen = time.perf_counter(), 0
+    last: dict[str, float] = {}
+    try:
+        while step < tc.max_steps:
+            sampler.set_epoch(step // per_epoch)
+            skip = step % per_epoch  # resuming mid-epoch: continue where the order left off
+            for i, b in enumerate(loader):
+                if i < skip:
+                    continue
+                if step >= tc.max_steps:
+                    break
+                b = to_device(b, device)
+                for g in opt.param_groups:
+                    g["lr"] = lr_at(step, tc)
+                wp, logit = forward(model, b)
+                losses = policy_loss(wp, logit, b["future"], b["arrived"], tc.loss, mc.pos_scale_m)
+                opt.zero_grad(set_to_none=True)
+                losses["loss"].backward()
+                torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)
+                opt.step()
+                step += 1
+                seen += len(wp)
+                bar.update(1)
+                last = {k: float(v.detach()) for k, v in losses.items()}
+                bar.set_postfix(loss=f"{last['loss']:.3f}", refresh=False)
+                if step % tc.log_every == 0 or step == tc.max_steps:
+                    now = time.perf_counter()
+                    log.write(json.dumps({"step": step, **last, "lr": lr_at(step - 1, tc),
+                                          "samples_per_s": round(seen / (now - t_last), 2)}) + "\n")
+                    log.flush()
+                    t_last, seen = now, 0
+                if len(val) and (step % tc.val_every == 0 or step == tc.max_steps):
+                    v = validate(model, val, device, tc.batch_size, tc.loss)
+                    log.write(json.dumps({"step": step, **v}) + "\n")
+                    log.flush()
+                    last.update(v)
+                if step % tc.ckpt_every == 0 or step == tc.max_steps:
+                    checkpoint.save(ck_dir / f"step-{step:07d}.safetensors", model, step, opt,
+                                    {"preset": preset, "reduce": tc.reduce, "track_grid": ds.record["config"].get("track_grid")})
+                    for old in sorted(ck_dir.glob("step-*.safetensors"))[:-tc.keep_checkpoints]:
+                        old.unlink()
+                    plot_losses(metrics_path, run / "loss.png")
+    finally:
+        log.close()
+        bar.close()
+    return {"step": step, "checkpoint": str(checkpoint.resolve(run)), **last}
