@@ -13,6 +13,8 @@ alternatives and the decode floor in the same run, as JSON (benchmarks/report.js
 - shards: shard writing on the sample's clips (rows/s, MB/s, time shares of decoding, JPEG,
   depth, tracks, people detection, Parquet) and random-access reading through the PyTorch
   dataset with 0 and 2 workers (run `make stages` first).
+- policy: training samples/s, inference latency and peak memory of the default policy and the
+  CLS-only baseline on this CPU, beside the paper's A100 figures.
 - synth: render time per stereo frame and a 10 s / 30 fps clip's wall time.
 - decode/probe: the sample's decode rate and probe's cost relative to it.
 """
@@ -110,6 +112,9 @@ def main() -> None:
     if Path("data/sample/shards/_dataset.json").is_file():
         report["shards_write"] = sb.bench_write()
         report["shards_read"] = sb.bench_read()
+    from benchmarks import policy as pb
+
+    report["policy"] = pb.bench()
     report["synth_render"] = bench_render()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
@@ -129,6 +134,9 @@ def main() -> None:
               f"time shares {c['time_share']}")
     if report.get("shards_read"):
         print(f"shard reading: {report['shards_read']}")
+    for v in report["policy"]["variants"]:
+        print(f"policy {v['preset']}: {v['train_samples_per_s']} training samples/s, {v['inference_ms_per_sample']} ms "
+              f"per sample, peak RSS {v['peak_rss_mb']} MB (paper, A100: {report['policy']['paper']})")
     r, d = report["synth_render"], report["decode_and_probe"]
     print(f"synth: {r['ms_per_stereo_frame_1_process']} ms per 960x960 stereo frame; 10 s clip ~"
           f"{r['projected_10s_30fps_clip_s_2_processes']} s with 2 processes")
