@@ -5,6 +5,7 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+RAY_STAMP := $(VENV)/.installed-ray
 MANIFEST ?= manifests/sample.csv
 WORKSPACE ?= data/sample
 CONFIG ?= pipelines/sample.toml
@@ -21,6 +22,11 @@ $(STAMP): pyproject.toml requirements.lock
 
 install: $(STAMP)
 
+# the tests also cover the Ray executor: the optional extra, on top of the default install
+$(RAY_STAMP): $(STAMP)
+	$(BIN)/python -m pip install -q -c requirements.lock -e '.[dev,bench,ray]'
+	touch $(RAY_STAMP)
+
 # The embedded sample: synthetic VR180 clips with ground truth, rendered once (cached).
 sample: $(STAMP)
 	$(BIN)/stereourban sample --out $(SAMPLE_DIR) --manifest manifests/sample.csv --jobs $(JOBS)
@@ -30,7 +36,7 @@ stages: $(STAMP)
 	$(BIN)/stereourban run --manifest $(MANIFEST) --workspace $(WORKSPACE) --config $(CONFIG) --jobs $(JOBS)
 	$(BIN)/stereourban inspect --workspace $(WORKSPACE)
 
-test: $(STAMP)
+test: $(RAY_STAMP)
 	$(BIN)/python -m pytest -q tests
 
 bench: $(STAMP)

@@ -15,6 +15,8 @@ alternatives and the decode floor in the same run, as JSON (benchmarks/report.js
   dataset with 0 and 2 workers (run `make stages` first).
 - policy: training samples/s, inference latency and peak memory of the default policy and the
   CLS-only baseline on this CPU, beside the paper's A100 figures.
+- scale_out: the odometry and shard stages of the sample with 1 and 2 worker processes, on the
+  local executor and on a local Ray (speed-ups).
 - synth: render time per stereo frame and a 10 s / 30 fps clip's wall time.
 - decode/probe: the sample's decode rate and probe's cost relative to it.
 """
@@ -113,6 +115,9 @@ def main() -> None:
         report["shards_write"] = sb.bench_write()
         report["shards_read"] = sb.bench_read()
     from benchmarks import policy as pb
+    from benchmarks import scale
+
+    report["scale_out"] = scale.bench()
 
     report["policy"] = pb.bench()
     report["synth_render"] = bench_render()
@@ -134,6 +139,8 @@ def main() -> None:
               f"time shares {c['time_share']}")
     if report.get("shards_read"):
         print(f"shard reading: {report['shards_read']}")
+    if report["scale_out"]:
+        print(f"scale-out (odometry + shard on the sample): {report['scale_out']}")
     for v in report["policy"]["variants"]:
         print(f"policy {v['preset']}: {v['train_samples_per_s']} training samples/s, {v['inference_ms_per_sample']} ms "
               f"per sample, peak RSS {v['peak_rss_mb']} MB (paper, A100: {report['policy']['paper']})")

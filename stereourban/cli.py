@@ -24,7 +24,8 @@ WorkspaceOpt = typer.Option(..., "--workspace", "-w", help="Output folder; re-ru
 ConfigOpt = typer.Option(None, "--config", "-c", help="Pipeline TOML (default: built-in defaults).")
 JobsOpt = typer.Option(None, "--jobs", "-j", help="Worker processes (default: executor.jobs of the config).")
 ForceOpt = typer.Option(False, "--force", help="Redo finished items.")
-ExecutorOpt = typer.Option("local", "--executor", help="local (ray arrives with the scale-out work).")
+ExecutorOpt = typer.Option(None, "--executor", help="local (default) or ray (needs stereourban[ray]).")
+AddressOpt = typer.Option(None, "--address", help="Ray cluster: auto, ray://host:10001, or empty for a local Ray.")
 QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bars.")
 
 
@@ -33,13 +34,22 @@ def _fail(msg: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
-def _prepare(manifest: Path, workspace: Path, config: Optional[Path], executor: str,
-             quiet: bool, preview: bool = False, stages: list = ()) -> tuple[list[Source], Workspace, PipelineConfig]:
+def _prepare(manifest: Path, workspace: Path, config: Optional[Path], executor: Optional[str],
+             quiet: bool, preview: bool = False, stages: list = (), address: Optional[str] = None
+             ) -> tuple[list[Source], Workspace, PipelineConfig]:
     """Validate everything (config, manifest, each stage's setup: models present) before writing anything."""
-    if executor != "local":
-        _fail(f"--executor {executor!r} is not available in this version; use 'local'")
     try:
         cfg = load_config(config)
+        if executor is not None:
+            cfg.executor.kind = executor
+        if address is not None:
+            cfg.executor.ray.address = address
+        if cfg.executor.kind not in ("local", "ray"):
+            raise ConfigError(f"executor {cfg.executor.kind!r} is not one of: local, ray")
+        if cfg.executor.kind == "ray":
+            from .ray_executor import _ray
+
+            _ray()
         sources = load_manifest(manifest)
         for stage in stages:
             if stage.check:
@@ -58,16 +68,18 @@ def _prepare(manifest: Path, workspace: Path, config: Optional[Path], executor: 
 
 
 def _run_stages(names: list[str], manifest: Path, workspace: Path, config: Optional[Path], jobs: Optional[int],
-                force: bool, executor: str, quiet: bool, preview: bool = False) -> None:
+                force: bool, executor: Optional[str], quiet: bool, preview: bool = False,
+                address: Optional[str] = None) -> None:
     from .executor import StageContext, run_stage
     from .stages import get_stage
 
     stages = [get_stage(n) for n in names]
-    sources, ws, cfg = _prepare(manifest, workspace, config, executor, quiet, preview, stages)
+    sources, ws, cfg = _prepare(manifest, workspace, config, executor, quiet, preview, stages, address)
     ctx = StageContext(ws, cfg, force)
     failed = 0
     for stage in stages:
-        summary = run_stage(stage, sources, ctx, jobs=jobs or cfg.executor.jobs, progress=cfg.executor.progress)
+        summary = run_stage(stage, sources, ctx, jobs=jobs or cfg.executor.jobs, progress=cfg.executor.progress,
+                            executor=cfg.executor.kind)
         typer.echo(summary.line(), err=True)
         for item, reason in summary.failures:
             typer.echo(f"  failed {item}: {reason}", err=True)
@@ -83,9 +95,9 @@ PreviewOpt = typer.Option(False, "--preview", help="Write preview.png and anagly
 
 def _stage_command(name: str, help_text: str) -> None:
     def command(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config: Optional[Path] = ConfigOpt,
-                jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: str = ExecutorOpt,
-                quiet: bool = QuietOpt) -> None:
-        _run_stages([name], manifest, workspace, config, jobs, force, executor, quiet)
+                jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: Optional[str] = ExecutorOpt,
+                quiet: bool = QuietOpt, address: Optional[str] = AddressOpt) -> None:
+        _run_stages([name], manifest, workspace, config, jobs, force, executor, quiet, address=address)
 
     command.__doc__ = help_text
     app.command(name)(command)
@@ -104,21 +116,21 @@ _register()  # download, probe first in --help: the pipeline's order
 
 @app.command("rectify")
 def rectify_cmd(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config: Optional[Path] = ConfigOpt,
-                jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: str = ExecutorOpt,
-                quiet: bool = QuietOpt, preview: bool = PreviewOpt) -> None:
+                jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: Optional[str] = ExecutorOpt,
+                quiet: bool = QuietOpt, preview: bool = PreviewOpt, address: Optional[str] = AddressOpt) -> None:
     """Cut clips and turn each eye into a rectified pinhole view, correcting the lens misalignment."""
-    _run_stages(["rectify"], manifest, workspace, config, jobs, force, executor, quiet, preview)
+    _run_stages(["rectify"], manifest, workspace, config, jobs, force, executor, quiet, preview, address)
 
 
 @app.command("filter")
 def filter_cmd(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config: Optional[Path] = ConfigOpt,
-               jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: str = ExecutorOpt,
-               quiet: bool = QuietOpt,
+               jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: Optional[str] = ExecutorOpt,
+               quiet: bool = QuietOpt, address: Optional[str] = AddressOpt,
                calibrate: Optional[Path] = typer.Option(None, "--calibrate", help="labels.csv (clip_id,start_s,end_s,"
                                                         "walking): print precision/recall per threshold")) -> None:
     """Keep the windows of egocentric forward walking (motion check, optional Qwen2-VL scorer)."""
     try:
-        _run_stages(["filter"], manifest, workspace, config, jobs, force, executor, quiet)
+        _run_stages(["filter"], manifest, workspace, config, jobs, force, executor, quiet, address=address)
     finally:
         if calibrate is not None:
             from .filters.calibrate import CalibrationError, calibrate as run_calibration, print_calibration
@@ -133,12 +145,13 @@ def filter_cmd(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, con
 
 @app.command("run")
 def run_all(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config: Optional[Path] = ConfigOpt,
-            jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: str = ExecutorOpt,
-            quiet: bool = QuietOpt, preview: bool = PreviewOpt) -> None:
+            jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: Optional[str] = ExecutorOpt,
+            quiet: bool = QuietOpt, preview: bool = PreviewOpt, address: Optional[str] = AddressOpt) -> None:
     """Every stage, in order."""
     from .stages import all_stages
 
-    _run_stages([s.name for s in all_stages()], manifest, workspace, config, jobs, force, executor, quiet, preview)
+    _run_stages([s.name for s in all_stages()], manifest, workspace, config, jobs, force, executor, quiet, preview,
+                address)
 
 
 @app.command("train")

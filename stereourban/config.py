@@ -23,11 +23,38 @@ class ConfigError(ValueError):
 
 
 @dataclass
+class RayResources:
+    """What one task of a stage asks Ray for (`--executor ray`)."""
+
+    num_cpus: float = 1.0
+    num_gpus: float = 0.0
+    memory_gb: float = 0.0  # 0: no memory reservation
+    max_retries: int = 1  # re-runs of a task whose worker died (an exception is never retried)
+
+
+@dataclass
+class RayConfig:
+    """The Ray executor: cluster address and per-stage resources (README "Run on a cluster")."""
+
+    address: str = ""  # "" starts a local Ray; "auto" joins the running cluster; "ray://host:10001"
+    actors: int = 2  # actor pool size for the model-backed stages (weights load once per actor)
+    default: RayResources = field(default_factory=RayResources)  # stages without a table of their own
+    download: RayResources = field(default_factory=RayResources)
+    probe: RayResources = field(default_factory=RayResources)
+    rectify: RayResources = field(default_factory=RayResources)
+    filter: RayResources = field(default_factory=RayResources)  # give it num_gpus = 1 for the Qwen2-VL scorer
+    odometry: RayResources = field(default_factory=RayResources)
+    shard: RayResources = field(default_factory=RayResources)
+
+
+@dataclass
 class ExecutorConfig:
     """How per-item stage work is run."""
 
-    jobs: int = 1  # worker processes; 1 runs in-process
+    jobs: int = 1  # worker processes of the local executor; 1 runs in-process
     progress: bool = True  # progress bars on stderr
+    kind: str = "local"  # local or ray (--executor overrides)
+    ray: RayConfig = field(default_factory=RayConfig)
 
 
 @dataclass

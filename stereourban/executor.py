@@ -81,6 +81,8 @@ class Stage:
     complete: Callable[[Task, Workspace, Entry], bool]
     help: str = ""
     check: Callable[[PipelineConfig], None] | None = None  # before any item: raise ConfigError on a bad setup
+    # the stage loads a model (an actor pool under Ray: weights once per worker), given the config
+    model_backed: Callable[[PipelineConfig], bool] | None = None
     # after the items (also when all were skipped): whole-dataset work, e.g. packing shards.
     # Returns a line for the summary; raising ItemFailed counts as one failure.
     finalize: Callable[[list[Source], "StageContext"], str] | None = None
@@ -137,10 +139,34 @@ def _downstream(stage: Stage) -> list[str]:
     return names[names.index(stage.name) + 1:] if stage.name in names else []
 
 
+def _run_pool(stage: Stage, todo: list[Task], ctx: StageContext, jobs: int, record: Callable[[_Result], None]) -> None:
+    # spawn, not fork: workers may load torch/OpenCV thread pools
+    ctx_mp = mp.get_context("spawn")
+    suspects: list[Task] = []
+    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx_mp) as pool:
+        futures = {pool.submit(_execute, stage, t, ctx): t for t in todo}
+        for fut in cf.as_completed(futures):
+            try:
+                record(fut.result())
+            except Exception:  # a worker died; the pool fails every task still in it
+                suspects.append(futures[fut])
+    # a dead worker takes the whole pool down: rerun each task it caught alone, so that
+    # only the one that really kills its process is recorded as failed
+    for task in suspects:
+        with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx_mp) as solo:
+            try:
+                res = solo.submit(_execute, stage, task, ctx).result()
+            except Exception as e:  # it dies on its own too: the culprit
+                res = _Result(task, Outcome(FAILED, f"worker process died: {type(e).__name__}: {e}"), time.time(), 0.0)
+        record(res)
+
+
 def run_stage(stage: Stage, sources: list[Source], ctx: StageContext, *, jobs: int = 1,
-              progress: bool = True) -> StageSummary:
-    """Run ``stage`` over every task that is not finished yet (all of them with ``ctx.force``).
-    Redoing an item invalidates its later stages' outcomes, so they run again too."""
+              progress: bool = True, executor: str = "local") -> StageSummary:
+    """Run ``stage`` over every task that is not finished yet (all of them with ``ctx.force``),
+    in-process, in a local process pool (``jobs``) or on Ray (``executor="ray"``); the ledger
+    is written here, by the driver, either way. Redoing an item invalidates its later stages'
+    outcomes, so they run again too."""
     ws = ctx.workspace
     later = _downstream(stage)
     summary = StageSummary(stage.name)
@@ -177,30 +203,15 @@ def run_stage(stage: Stage, sources: list[Source], ctx: StageContext, *, jobs: i
             bar.update(1)
             bar.set_postfix(done=summary.done, filtered=summary.filtered, failed=summary.failed, refresh=False)
 
-        if jobs <= 1 or len(todo) <= 1:
+        if executor == "ray" and todo:
+            from .ray_executor import run_on_ray
+
+            run_on_ray(stage, todo, ctx, record)
+        elif jobs <= 1 or len(todo) <= 1:
             for task in todo:
                 record(_execute(stage, task, ctx))
         else:
-            # spawn, not fork: workers may load torch/OpenCV thread pools
-            ctx_mp = mp.get_context("spawn")
-            suspects: list[Task] = []
-            with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx_mp) as pool:
-                futures = {pool.submit(_execute, stage, t, ctx): t for t in todo}
-                for fut in cf.as_completed(futures):
-                    try:
-                        record(fut.result())
-                    except Exception:  # a worker died; the pool fails every task still in it
-                        suspects.append(futures[fut])
-            # a dead worker takes the whole pool down: rerun each task it caught alone, so that
-            # only the one that really kills its process is recorded as failed
-            for task in suspects:
-                with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx_mp) as solo:
-                    try:
-                        res = solo.submit(_execute, stage, task, ctx).result()
-                    except Exception as e:  # it dies on its own too: the culprit
-                        res = _Result(task, Outcome(FAILED, f"worker process died: {type(e).__name__}: {e}"),
-                                      time.time(), 0.0)
-                record(res)
+            _run_pool(stage, todo, ctx, jobs, record)
         bar.close()
     if stage.finalize is not None:
         try:

@@ -36,7 +36,7 @@ def test_bad_manifest_and_config_fail_before_writing_anything(tmp_path):
     assert r.returncode == 2 and "unknown config key 'probe.check_frame'" in r.stderr
     assert not ws.exists()
     r = cli("run", "--manifest", m, "--workspace", ws, "--executor", "spark")
-    assert r.returncode == 2 and "--executor 'spark'" in r.stderr
+    assert r.returncode == 2 and "executor 'spark' is not one of: local, ray" in r.stderr
 
 
 @pytest.fixture

@@ -74,6 +74,10 @@ def _complete(task: Task, ws: Workspace, entry: Entry) -> bool:
     return (ws.clip_dir(task.item) / "filter.json").is_file()
 
 
+def _uses_model(cfg: PipelineConfig) -> bool:
+    return "qwen2vl" in cfg.filter.scorers
+
+
 def _check(cfg: PipelineConfig) -> None:
     unknown = [s for s in cfg.filter.scorers if s not in SCORERS]
     if unknown:
@@ -220,4 +224,4 @@ def run(task: Task, ctx: StageContext) -> Outcome:
 
 STAGE = Stage("filter", "clip", _tasks, run, _complete,
               help="Keep the windows of egocentric forward walking (motion check, optional Qwen2-VL scorer).",
-              check=_check)
+              check=_check, model_backed=_uses_model)
