@@ -44,6 +44,24 @@ def bench_clip(clip_dir: Path, gt_tum: Path) -> list[dict]:
                     "ate_pct_of_length": round(acc["ate_se3_pct_of_length"], 3), "ate_m": round(acc["ate_se3_rmse_m"], 4),
                     "scale_error_pct": round(acc["scale_error_pct"], 3), "rpe_m_per_m": round(acc.get("rpe_m_per_m", np.nan), 4),
                     "path_length_m": acc["path_length_m"]})
+    # the pycolmap fallback on the same clip: the whole reconstruction (decode, SIFT, matching, mapping)
+    from stereourban.odometry.colmap_sfm import ColmapSettings, reconstruct
+
+    t0 = time.perf_counter()
+    segs, figs = reconstruct(clip, [[0.0, 1e9]], ColmapSettings())
+    wall = time.perf_counter() - t0
+    row = {"clip": clip_dir.name, "method": "colmap", "frames": figs.get("frames"), "registered": figs.get("registered"),
+           "segments": len(segs), "seconds": round(wall, 1), "fps": round(figs.get("frames", 0) / wall, 2),
+           "steps_s": {k: figs[k] for k in ("decode_s", "extract_s", "match_s", "map_s") if k in figs}}
+    if segs:
+        best = max(segs, key=lambda s: len(s["t"]))
+        with tempfile.TemporaryDirectory() as d:
+            est = Path(d) / "est.tum"
+            write_tum(est, best["t"], best["poses"])
+            acc = evaluate_tum(est, gt_tum)
+        row.update({"ate_pct_of_length": round(acc["ate_se3_pct_of_length"], 3),
+                    "scale_error_pct": round(acc["scale_error_pct"], 3), "path_length_m": acc["path_length_m"]})
+    out.append(row)
     return out
 
 

@@ -131,6 +131,11 @@ def main() -> None:
     m = report["rectify_memory"]
     print(f"rectify memory: {m} (long/short {m['ratio_long_over_short']})")
     for o in report["odometry"]:
+        if o.get("method") == "colmap":
+            print(f"odometry {o['clip']} (colmap fallback): {o['registered']}/{o['frames']} frames registered in "
+                  f"{o['seconds']} s ({o['fps']} frames/s); ATE {o.get('ate_pct_of_length')}%, scale error "
+                  f"{o.get('scale_error_pct')}%")
+            continue
         print(f"odometry {o['clip']} (BA {'on' if o['bundle_adjustment'] else 'off'}): {o['vo_fps']} frames/s VO, "
               f"{o['with_decode_fps']} with decoding; ATE {o['ate_pct_of_length']}% of {o['path_length_m']:.1f} m, "
               f"scale error {o['scale_error_pct']}%, RPE {o['rpe_m_per_m']} m/m")

@@ -145,7 +145,10 @@ class FilterConfig:
 class OdometryConfig:
     """Metric trajectories of the kept spans (stages/odometry.py, odometry/stereo_vo.py)."""
 
-    method: str = "stereo-vo"
+    method: str = "stereo-vo"  # stereo-vo (OpenCV) or colmap (pycolmap SfM with the stereo rig)
+    fallback: str = "colmap"  # when stereo-vo keeps no segment of a clip: colmap, or none
+    colmap_rate_hz: float = 5.0  # frames per second the colmap method reconstructs
+    colmap_max_features: int = 2048  # SIFT features per image
     min_segment_s: float = 10.0  # shorter tracked segments are dropped (the label horizon)
     black_max_mean: float = 8.0  # a left view darker than this (mean, 8-bit) is no data: the segment ends
     frozen_max_diff: float = 0.3  # mean |difference| to the previous frame below this: frozen video, ends

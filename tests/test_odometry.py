@@ -164,3 +164,31 @@ def test_bundle_adjustment_brings_a_perturbed_window_to_the_noise_floor():
     assert err(start, X0) > 5 * noise
     assert np.median(e) < 2.0 * noise and err(out, Xo) < 2.0 * noise
     assert np.allclose(out[0], start[0])  # the gauge keyframe stays where it was
+
+
+def test_colmap_fallback_when_stereo_vo_is_told_to_fail(walk, tmp_path):
+    """stereo-vo asked for impossible inlier counts loses every frame: the clip falls back to
+    pycolmap with the stereo rig, and the result is still metric."""
+    mp4, _, _ = walk
+    ctx = make_ctx(tmp_path / "ws", min_inliers=100_000)
+    led = pipeline(ctx, [Source("walk", str(mp4))])
+    e = led["walk-c000"]
+    assert e.status == "done", e.reason
+    assert e.figures["method"] == "colmap" and "stereo-vo" in e.figures["fallback_from"]
+    assert e.figures["colmap"]["registered"] == e.figures["colmap"]["frames"] == 30  # 6 s at 5 Hz
+    tum = ctx.workspace.odometry_dir() / "walk-c000.tum"
+    r = evaluate_tum(tum, mp4.with_suffix(".gt") / "left.tum")
+    assert r["ate_se3_pct_of_length"] < 1.0 and r["scale_error_pct"] < 3.0, r
+    assert not list(ctx.workspace.odometry_dir().glob(".tmp-*"))  # the work folder is gone
+
+
+def test_the_colmap_method_can_be_asked_for_and_a_bad_one_is_refused(tmp_path):
+    from stereourban.config import ConfigError
+    from stereourban.stages.odometry import _check
+
+    cfg = PipelineConfig()
+    cfg.odometry.method = "colmap"
+    _check(cfg)
+    cfg.odometry.method = "orb-slam"
+    with pytest.raises(ConfigError, match="orb-slam"):
+        _check(cfg)

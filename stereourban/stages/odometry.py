@@ -3,7 +3,10 @@
 Each kept span is tracked by the stereo VO (odometry/stereo_vo.py). A segment ends where
 tracking is lost, or at a black or frozen frame (no data: motion is never invented across
 it); tracking restarts in a new world frame at the next good frame. Segments shorter than
-``min_segment_s`` are dropped with the reason.
+``min_segment_s`` are dropped with the reason. When stereo-vo keeps no segment of a clip
+(``odometry.fallback = "colmap"``), or when ``odometry.method = "colmap"``, the clip is
+reconstructed by pycolmap with the stereo rig instead (odometry/colmap_sfm.py); the ledger's
+``method`` figure says which one made the trajectory, and ``fallback_from`` why.
 
 Outputs (contract): ``W/odometry/<clip_id>.tum`` when the clip was tracked throughout as one
 segment, else ``<clip_id>.1.tum``, ``<clip_id>.2.tum``, ... each in its own world frame (its
@@ -29,7 +32,7 @@ from ..manifest import Source
 from ..odometry.stereo_vo import StereoVO, VOSettings
 from ..workspace import Workspace, atomic_write_text, read_json
 
-METHODS = ("stereo-vo",)
+METHODS = ("stereo-vo", "colmap")
 
 
 def tum_paths(ws: Workspace, clip_id: str) -> list:
@@ -51,6 +54,8 @@ def _complete(task: Task, ws: Workspace, entry: Entry) -> bool:
 def _check(cfg: PipelineConfig) -> None:
     if cfg.odometry.method not in METHODS:
         raise ConfigError(f"odometry.method {cfg.odometry.method!r} is not available (choose from {', '.join(METHODS)})")
+    if cfg.odometry.fallback not in ("colmap", "none"):
+        raise ConfigError(f"odometry.fallback must be 'colmap' or 'none', got {cfg.odometry.fallback!r}")
 
 
 def vo_settings(cfg) -> VOSettings:
@@ -113,18 +118,39 @@ def track_clip(clip: RectifiedClip, spans: list[list[float]], cfg) -> tuple[list
     return segments, quality
 
 
+def colmap_clip(clip: RectifiedClip, spans: list[list[float]], cfg, work) -> tuple[list[dict], list[dict], dict]:
+    """The pycolmap method: segments, quality rows (one per reconstructed frame), figures."""
+    from ..odometry.colmap_sfm import ColmapSettings, reconstruct
+
+    segments, figs = reconstruct(clip, spans, ColmapSettings(cfg.colmap_rate_hz, cfg.colmap_max_features), work)
+    quality = [{"timestamp_s": float(t), "segment": k, "tracked": 0, "inliers": 0, "inlier_ratio": 0.0,
+                "reproj_px": figs.get("reprojection_px", float("nan")), "keyframe": 1, "event": "colmap"}
+               for k, s in enumerate(segments, start=1) for t in s["t"]]
+    return segments, quality, figs
+
+
 def run(task: Task, ctx: StageContext) -> Outcome:
     ws, cfg = ctx.workspace, ctx.config.odometry
     clip = RectifiedClip(ws.clip_dir(task.item))
     spans = read_json(clip.root / "filter.json")["spans"]
+    ws.odometry_dir().mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    segments, quality = track_clip(clip, spans, cfg)
+    method, extra = cfg.method, {}
+    if method == "stereo-vo":
+        segments, quality = track_clip(clip, spans, cfg)
+        if cfg.fallback == "colmap" and not any(s["t"][-1] - s["t"][0] >= cfg.min_segment_s - 1e-6 for s in segments):
+            # stereo-vo kept nothing of this clip: reconstruct it with pycolmap instead
+            why = "; ".join(s["end"] for s in segments) or "no frame tracked"
+            segments, quality, cfig = colmap_clip(clip, spans, cfg, ws.odometry_dir())
+            method, extra = "colmap", {"fallback_from": f"stereo-vo: {why[:300]}", "colmap": cfig}
+    else:
+        segments, quality, cfig = colmap_clip(clip, spans, cfg, ws.odometry_dir())
+        extra = {"colmap": cfig}
     seconds = time.perf_counter() - t0
     long_enough = [s["t"][-1] - s["t"][0] >= cfg.min_segment_s - 1e-6 for s in segments]
     kept = [s for s, ok in zip(segments, long_enough) if ok]
     dropped = [f"{s['t'][0]:.2f}-{s['t'][-1]:.2f} s ({s['end']})" for s, ok in zip(segments, long_enough) if not ok]
     d = ws.odometry_dir()
-    d.mkdir(parents=True, exist_ok=True)
     old = set(tum_paths(ws, task.item))
     names = [f"{task.item}.tum"] if len(kept) == 1 and len(segments) == 1 else \
         [f"{task.item}.{i + 1}.tum" for i in range(len(kept))]
@@ -140,7 +166,8 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     atomic_write_text(d / f"{task.item}.quality.csv", buf.getvalue())
     lengths = [float(np.linalg.norm(np.diff(s["poses"][:, :3, 3], axis=0), axis=1).sum()) for s in kept]
     ok_rows = [q for q in quality if q["segment"]]
-    figures = {"segments": len(kept), "frames": sum(len(s["t"]) for s in kept), "length_m": round(sum(lengths), 3),
+    figures = {"method": method, **extra,
+               "segments": len(kept), "frames": sum(len(s["t"]) for s in kept), "length_m": round(sum(lengths), 3),
                "dropped": dropped, "ends": [s["end"] for s in segments], "fps": round(len(ok_rows) / max(seconds, 1e-6), 1),
                "median_inliers": float(np.median([q["inliers"] for q in ok_rows])) if ok_rows else 0.0,
                "median_reproj_px": float(np.nanmedian([q["reproj_px"] for q in ok_rows])) if ok_rows else None}
