@@ -188,7 +188,10 @@ def evaluate_cmd(checkpoint: Optional[Path] = typer.Option(None, "--checkpoint",
                  compare: list[str] = typer.Option([], "--compare", help="NAME=CHECKPOINT, e.g. citywalker=runs/cw"),
                  as_json: bool = typer.Option(False, "--json", help="One JSON object: method -> scenario -> metrics"),
                  predictions: Optional[Path] = typer.Option(None, "--predictions", help="Per-sample predictions (Parquet)"),
-                 device: str = typer.Option("auto", "--device")) -> None:
+                 device: str = typer.Option("auto", "--device"),
+                 executor: str = typer.Option("local", "--executor", help="local, or ray: an actor pool of policies"),
+                 address: Optional[str] = AddressOpt,
+                 actors: int = typer.Option(2, "--actors", help="Ray actors (each loads the checkpoint once)")) -> None:
     """The paper's table (L2, MAOE, arrival per scenario, Mean, All) for the policy and baselines."""
     from .policy.evaluate import evaluate
     from .policy.metrics import format_table
@@ -200,8 +203,11 @@ def evaluate_cmd(checkpoint: Optional[Path] = typer.Option(None, "--checkpoint",
         k, v = c.split("=", 1)
         others[k] = v
     try:
-        res = evaluate(checkpoint, shards, split, [b for b in baselines.split(",") if b], others, predictions, device)
-    except (FileNotFoundError, ValueError) as e:
+        if executor not in ("local", "ray"):
+            raise ValueError(f"--executor {executor!r} is not one of: local, ray")
+        res = evaluate(checkpoint, shards, split, [b for b in baselines.split(",") if b], others, predictions, device,
+                       executor=executor, actors=actors, address=address or "")
+    except (FileNotFoundError, ValueError, ConfigError) as e:
         _fail(str(e))
     if as_json:
         typer.echo(json.dumps(res))

@@ -137,3 +137,46 @@ def test_the_default_install_runs_without_ray(tmp_path):
             "assert r.exit_code == 0 and '--executor' in r.output, r.output\n"
             "import stereourban.stages, stereourban.executor\n")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).returncode == 0
+
+
+def test_the_qwen2vl_filter_runs_on_an_actor_pool_loading_weights_once(local_ray, render, tmp_path):
+    from test_odometry import make_ctx, pipeline as run_pipeline
+
+    from tiny_qwen import build_tiny_qwen2vl
+
+    model = build_tiny_qwen2vl(tmp_path / "tiny-qwen2vl")
+    mp4 = render("o-walk", preset="walk", eye_width=960, eye_height=960, seconds=6.0, gop_s=1.0)  # as test_odometry
+    ctx = make_ctx(tmp_path / "ws")
+    sources = [Source(v, str(mp4)) for v in ("q1", "q2", "q3")]
+    run_pipeline(ctx, sources, stages=(download.STAGE, probe.STAGE, rectify.STAGE))
+    cfg = ctx.config
+    cfg.filter.scorers = ["motion", "qwen2vl"]
+    cfg.filter.qwen2vl.model, cfg.filter.qwen2vl.device = str(model), "cpu"
+    cfg.filter.qwen2vl.max_pixels, cfg.filter.qwen2vl.threshold = 112 * 112, 0.0
+    cfg.filter.motion.min_speed_mps = 0.0
+    cfg.executor.ray.actors = 1
+    s = run_stage(filter_stage.STAGE, sources, ctx, progress=False, executor="ray")
+    assert s.failed == 0 and s.done == 3, (s, ledger_view(ctx.workspace))
+    with Ledger(ctx.workspace.ledger_path) as led:
+        procs = [e.figures["scorer_process"] for e in led.entries("filter")]
+    assert len(procs) == 3 and len({p["pid"] for p in procs}) == 1  # one actor scored every clip
+    assert all(p["model_loads"] == 1 for p in procs) and procs[0]["pid"] != os.getpid()  # loaded once, remotely
+
+
+def test_evaluate_on_an_actor_pool_gives_the_local_numbers(local_ray, tmp_path):
+    from policydata import make_shards
+    from test_policy import tiny
+
+    from stereourban.policy.evaluate import evaluate
+    from stereourban.policy.train import train
+
+    shards = make_shards(tmp_path / "pol", train_videos=3, test_videos=2, rows=40)
+    tc, mc = tiny(5)
+    train(shards, tmp_path / "run", tc, mc, progress=False)
+    local = evaluate(tmp_path / "run", shards, "test", device="cpu", predictions=tmp_path / "l.parquet")
+    remote = evaluate(tmp_path / "run", shards, "test", device="cpu", predictions=tmp_path / "r.parquet",
+                      executor="ray", actors=2)
+    assert remote == local
+    import pyarrow.parquet as pq
+
+    assert pq.read_table(tmp_path / "r.parquet").equals(pq.read_table(tmp_path / "l.parquet"))

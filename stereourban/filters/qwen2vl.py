@@ -141,10 +141,15 @@ _CACHE: dict[tuple, Qwen2VLScorer] = {}
 
 def get_scorer(model: str, device: str, dtype: str, max_pixels: int) -> Qwen2VLScorer:
     """One loaded model per process (and per settings): weights load once per worker."""
+    global LOADS
     key = (model, device, dtype, max_pixels)
     if key not in _CACHE:
         _CACHE[key] = Qwen2VLScorer(model, device, dtype, max_pixels)
+        LOADS += 1
     return _CACHE[key]
+
+
+LOADS = 0  # models this process has loaded (the ledger records it: one per worker is the goal)
 
 
 def frames_for_window(start: float, end: float, n: int) -> list[float]:

@@ -47,6 +47,41 @@ def predict(ckpt: str | Path, shards: Path, split: str, device: str = "auto", ba
     return (np.concatenate(preds) if preds else np.zeros((0, H, 2)), np.concatenate(probs) if probs else np.zeros(0))
 
 
+class _Predictor:
+    """A Ray actor holding one loaded policy: the checkpoint loads once per worker."""
+
+    def __init__(self, ckpt: str, device: str):
+        self.dev = pick_device(device)
+        self.model, self.meta = checkpoint.load(ckpt, str(self.dev))
+
+    def predict(self, shards: str, split: str, indices: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        reduce = int(self.meta["extra"].get("reduce", 0)) or _reduce_for(self.model, Path(shards))
+        ds = torch.utils.data.Subset(dataset_for(Path(shards), split, self.model.cfg, reduce), indices)
+        preds, probs = [], []
+        with torch.no_grad():
+            for b in torch.utils.data.DataLoader(ds, batch_size=16, collate_fn=collate):
+                wp, logit = forward(self.model, to_device(b, self.dev))
+                preds.append(wp.cpu().numpy()), probs.append(torch.sigmoid(logit).cpu().numpy())
+        return np.concatenate(preds), np.concatenate(probs)
+
+
+def predict_on_ray(ckpt: str | Path, shards: Path, split: str, device: str = "auto", actors: int = 2,
+                   chunk: int = 64, address: str = "") -> tuple[np.ndarray, np.ndarray]:
+    """``predict`` on a pool of Ray actors (each loads the checkpoint once); same order and values."""
+    from ray.util import ActorPool
+
+    from ..ray_executor import _ray, connect
+
+    ray = _ray()
+    connect(address)
+    n = len(ShardDataset(shards, split, images=False, depth=False, tracks=False))
+    chunks = [list(range(i, min(i + chunk, n))) for i in range(0, n, chunk)]
+    Actor = ray.remote(_Predictor)
+    pool = ActorPool([Actor.remote(str(checkpoint.resolve(ckpt)), device) for _ in range(max(1, min(actors, len(chunks))))])
+    parts = list(pool.map(lambda a, idx: a.predict.remote(str(shards), split, idx), chunks))
+    return np.concatenate([p for p, _ in parts]), np.concatenate([q for _, q in parts])
+
+
 def _reduce_for(model, shards: Path) -> int:
     from ..dataset.shards import read_dataset
 
@@ -56,8 +91,10 @@ def _reduce_for(model, shards: Path) -> int:
 
 def evaluate(ckpt: str | Path | None, shards: str | Path, split: str = "test", baselines: list[str] = (),
              compare: dict[str, str] | None = None, predictions: str | Path | None = None, device: str = "auto",
-             backbone: torch.nn.Module | None = None) -> dict[str, dict]:
-    """method -> scenario table; ``policy`` is ``ckpt``. Writes ``predictions`` (Parquet) for it."""
+             backbone: torch.nn.Module | None = None, executor: str = "local", actors: int = 2,
+             address: str = "") -> dict[str, dict]:
+    """method -> scenario table; ``policy`` is ``ckpt``. Writes ``predictions`` (Parquet) for it.
+    ``executor="ray"`` predicts on a pool of ``actors`` Ray actors."""
     shards = Path(shards)
     lab = labels(shards, split)
     if not len(lab["clip_id"]):
@@ -65,7 +102,10 @@ def evaluate(ckpt: str | Path | None, shards: str | Path, split: str = "test", b
     out: dict[str, dict] = {}
     runs = ({"policy": ckpt} if ckpt else {}) | dict(compare or {})
     for name, path in runs.items():
-        pred, prob = predict(path, shards, split, device, backbone=backbone if name == "policy" else None)
+        if executor == "ray":
+            pred, prob = predict_on_ray(path, shards, split, device, actors, address=address)
+        else:
+            pred, prob = predict(path, shards, split, device, backbone=backbone if name == "policy" else None)
         out[name] = scenario_table(per_sample(pred, lab["future"], prob, lab["arrived"]), lab["scenarios"])
         if name == "policy" and predictions:
             write_predictions(predictions, lab, pred, prob)
