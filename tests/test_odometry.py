@@ -123,8 +123,9 @@ def test_segments_shorter_than_the_horizon_are_dropped_with_the_reason(walk, tmp
     cfg = ctx.config
     led = pipeline(StageContext(ws, cfg, force=True), [Source("walk", str(mp4))], stages=(odometry.STAGE,))
     e = led["walk-c000"]
-    assert e.status == "filtered" and "no tracked segment of 2 s" in e.reason
-    assert "0.00-0.90 s (black frame at 1.00 s)" in e.reason
+    assert e.status == "filtered" and "no tracked segment of 2 s: stereo-vo: " in e.reason
+    assert "0.00-0.90 s (black frame at 1.00 s)" in e.reason  # what stereo-vo saw
+    assert "colmap fallback: " in e.reason and e.figures["method"] == "colmap"  # and what the fallback made of it
     assert not list(ws.odometry_dir().glob("walk-c000*.tum"))
 
 

@@ -54,6 +54,7 @@ def reconstruct(clip: RectifiedClip, spans: list[list[float]], s: ColmapSettings
 
     import pycolmap
 
+    pycolmap.logging.minloglevel = 1  # warnings and errors only: COLMAP's per-image INFO lines drown the bars
     cal, fr = clip.calib, clip.frames
     times = np.asarray(fr["timestamp_s"], float)
     picked = _pick(times, spans, s.rate_hz)

@@ -118,6 +118,10 @@ def track_clip(clip: RectifiedClip, spans: list[list[float]], cfg) -> tuple[list
     return segments, quality
 
 
+def _describe(segments: list[dict]) -> list[str]:
+    return [f"{s['t'][0]:.2f}-{s['t'][-1]:.2f} s ({s['end']})" for s in segments]
+
+
 def colmap_clip(clip: RectifiedClip, spans: list[list[float]], cfg, work) -> tuple[list[dict], list[dict], dict]:
     """The pycolmap method: segments, quality rows (one per reconstructed frame), figures."""
     from ..odometry.colmap_sfm import ColmapSettings, reconstruct
@@ -140,7 +144,7 @@ def run(task: Task, ctx: StageContext) -> Outcome:
         segments, quality = track_clip(clip, spans, cfg)
         if cfg.fallback == "colmap" and not any(s["t"][-1] - s["t"][0] >= cfg.min_segment_s - 1e-6 for s in segments):
             # stereo-vo kept nothing of this clip: reconstruct it with pycolmap instead
-            why = "; ".join(s["end"] for s in segments) or "no frame tracked"
+            why = "; ".join(_describe(segments)) or "nothing tracked"
             segments, quality, cfig = colmap_clip(clip, spans, cfg, ws.odometry_dir())
             method, extra = "colmap", {"fallback_from": f"stereo-vo: {why[:300]}", "colmap": cfig}
     else:
@@ -149,7 +153,7 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     seconds = time.perf_counter() - t0
     long_enough = [s["t"][-1] - s["t"][0] >= cfg.min_segment_s - 1e-6 for s in segments]
     kept = [s for s, ok in zip(segments, long_enough) if ok]
-    dropped = [f"{s['t'][0]:.2f}-{s['t'][-1]:.2f} s ({s['end']})" for s, ok in zip(segments, long_enough) if not ok]
+    dropped = _describe([s for s, ok in zip(segments, long_enough) if not ok])
     d = ws.odometry_dir()
     old = set(tum_paths(ws, task.item))
     names = [f"{task.item}.tum"] if len(kept) == 1 and len(segments) == 1 else \
@@ -172,7 +176,8 @@ def run(task: Task, ctx: StageContext) -> Outcome:
                "median_inliers": float(np.median([q["inliers"] for q in ok_rows])) if ok_rows else 0.0,
                "median_reproj_px": float(np.nanmedian([q["reproj_px"] for q in ok_rows])) if ok_rows else None}
     if not kept:
-        raise Filtered(f"no tracked segment of {cfg.min_segment_s:g} s: " + ("; ".join(dropped) or "nothing tracked"),
+        tried = f"{extra['fallback_from']}; colmap fallback: " if "fallback_from" in extra else ""
+        raise Filtered(f"no tracked segment of {cfg.min_segment_s:g} s: {tried}" + ("; ".join(dropped) or "nothing tracked"),
                        figures)
     return Outcome(figures=figures)
 
