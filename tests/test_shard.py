@@ -249,3 +249,45 @@ def test_hog_finds_the_rendered_pedestrians():
     boxes = HOGPeople(PeopleSettings())((np.clip(rgb, 0, 1) * 255).astype(np.uint8))
     assert len(boxes) == 2
     assert people_tags(boxes, 640, 480) == []  # 5 m away: not yet 'proximity' at 640x480
+
+
+def test_kill_9_during_packing_publishes_nothing_and_the_rerun_packs(walk, tmp_path):
+    """A real SIGKILL in the middle of writing a shard: the published folder is untouched, the
+    leftovers are only a temporary folder beside it, and a re-run packs the same bytes."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    mp4, ctx, df = walk
+    out = ctx.workspace.root / "shards"
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    part = shard.part_path(ctx.workspace, "walk-c000")
+    code = f"""
+import time, pyarrow.parquet as pq
+from pathlib import Path
+from stereourban.dataset import shards
+real = pq.write_table
+def slow(table, where, **kw):
+    real(table, where, **kw)
+    data = Path(where).read_bytes()
+    Path(where).write_bytes(data[: len(data) // 2])
+    print("WRITING", flush=True)
+    time.sleep(60)
+shards.pq.write_table = slow
+shards.pack([("walk-c000", "train", Path({str(part)!r}))], Path({str(out)!r}), 256, 16, 3, {{"sources": []}})
+"""
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "WRITING"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    leftovers = list(ctx.workspace.root.glob(".tmp-shards-*"))
+    assert leftovers and list(leftovers[0].glob("*.parquet"))  # the torn shard lies outside W/shards
+    assert len(pd.read_parquet(out)) == 3
+    assert ctx.workspace.clean_temporaries() >= 1 and not list(ctx.workspace.root.glob(".tmp-shards-*"))
+    forced = run_stage(shard.STAGE, [Source("walk", str(mp4), license="CC-BY-4.0")],
+                       StageContext(ctx.workspace, ctx.config, force=True), progress=False)
+    assert forced.failed == 0
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
