@@ -258,7 +258,6 @@ def test_kill_9_during_packing_publishes_nothing_and_the_rerun_packs(walk, tmp_p
     import signal
     import subprocess
     import sys
-    import time
 
     mp4, ctx, df = walk
     out = ctx.workspace.root / "shards"

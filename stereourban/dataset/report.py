@@ -11,6 +11,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from .depth import decode_png_mm
+from .labels import ground_frame
 from .loader import decode_jpeg
 from .shards import SCENARIOS, SPLITS, read_dataset, shard_files
 
@@ -48,8 +49,6 @@ def print_shards_report(rep: dict[str, Any]) -> None:
 
 def _ground_to_image(xy: np.ndarray, pose: np.ndarray, up: np.ndarray, K: np.ndarray, height: float) -> np.ndarray:
     """Ground-plane points (x right, y forward) of the current frame -> pixels (NaN behind the camera)."""
-    from .labels import ground_frame
-
     R = pose[:3, :3]
     right, fwd = ground_frame(pose, up)
     pts = xy[:, :1] * (R.T @ right) + xy[:, 1:] * (R.T @ fwd) - height * (R.T @ up)  # camera coordinates

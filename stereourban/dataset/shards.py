@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -90,6 +89,20 @@ def _row_bytes(table: pa.Table) -> list[int]:
     return [len(l) + len(r) + sum(map(len, c)) + sum(map(len, d)) + 2048 for l, r, c, d in zip(*cols)]
 
 
+def _write_shard(folder: Path, split: str, pieces: list[pa.Table], row_group_rows: int, compression_level: int,
+                 shards: list[dict[str, Any]], footers: list[pq.FileMetaData]) -> None:
+    """Write the next shard of ``split`` from ``pieces``; its entry goes to ``shards``, its footer to ``footers``."""
+    name = f"{split}-{sum(s['split'] == split for s in shards):05d}.parquet"
+    table = pa.concat_tables(pieces)
+    pq.write_table(table, folder / name, row_group_size=row_group_rows, compression="zstd",
+                   compression_level=compression_level, write_statistics=["clip_id", "timestamp_s"],
+                   metadata_collector=footers)
+    footers[-1].set_file_path(name)  # _metadata refers to the shard by its name in the folder
+    data = (folder / name).read_bytes()
+    shards.append({"file": name, "split": split, "rows": table.num_rows, "bytes": len(data),
+                   "sha256": hashlib.sha256(data).hexdigest(), "clips": sorted(set(table["clip_id"].to_pylist()))})
+
+
 def pack(parts: list[tuple[str, str, Path]], out_dir: Path, target_mb: float, row_group_rows: int,
          compression_level: int, meta: dict[str, Any]) -> dict[str, Any]:
     """Pack (clip_id, split, part path) into sized shards in a new ``out_dir``; returns the
@@ -99,28 +112,9 @@ def pack(parts: list[tuple[str, str, Path]], out_dir: Path, target_mb: float, ro
     footers: list[pq.FileMetaData] = []
     with atomic_dir(out_dir) as tmp:
         for split in SPLITS:
-            mine = sorted((c, p) for c, s, p in parts if s == split)
-            buf: list[pa.Table] = []
+            pieces: list[pa.Table] = []  # the next shard's rows, as slices of parts
             size = 0.0
-
-            def flush() -> None:
-                nonlocal buf, size
-                if not buf:
-                    return
-                table = pa.concat_tables(buf)
-                name = f"{split}-{sum(s['split'] == split for s in shards):05d}.parquet"
-                pq.write_table(table, tmp / name, row_group_size=row_group_rows, compression="zstd",
-                               compression_level=compression_level, write_statistics=["clip_id", "timestamp_s"])
-                md = pq.read_metadata(tmp / name)
-                md.set_file_path(name)
-                footers.append(md)
-                data = (tmp / name).read_bytes()
-                shards.append({"file": name, "split": split, "rows": table.num_rows, "bytes": len(data),
-                               "sha256": hashlib.sha256(data).hexdigest(),
-                               "clips": sorted(set(table["clip_id"].to_pylist()))})
-                buf, size = [], 0.0
-
-            for clip_id, path in mine:
+            for _, path in sorted((c, p) for c, s, p in parts if s == split):
                 t = pq.read_table(path, schema=PART_SCHEMA)
                 t = t.append_column(pa.field("split", pa.string()), pa.array([split] * t.num_rows, pa.string()))
                 t = t.select(SCHEMA.names).cast(SCHEMA)
@@ -128,13 +122,14 @@ def pack(parts: list[tuple[str, str, Path]], out_dir: Path, target_mb: float, ro
                 for i, nbytes in enumerate(_row_bytes(t)):  # cut inside a clip too: no shard grows past the target
                     if size > 0 and size + nbytes > target:
                         if i > start:
-                            buf.append(t.slice(start, i - start))
-                        flush()
-                        start = i
+                            pieces.append(t.slice(start, i - start))
+                        _write_shard(tmp, split, pieces, row_group_rows, compression_level, shards, footers)
+                        pieces, size, start = [], 0.0, i
                     size += nbytes
                 if t.num_rows > start:
-                    buf.append(t.slice(start, t.num_rows - start))
-            flush()
+                    pieces.append(t.slice(start, t.num_rows - start))
+            if pieces:
+                _write_shard(tmp, split, pieces, row_group_rows, compression_level, shards, footers)
         record = dict(meta, schema_version=SCHEMA_VERSION, shards=shards,
                       columns={f.name: str(f.type) for f in SCHEMA})
         (tmp / RECORD).write_text(json.dumps(record, indent=2, sort_keys=False) + "\n")
@@ -187,7 +182,3 @@ def scenario_counts(scenarios: list[list[str]]) -> dict[str, int]:
         for s in tags:
             out[s] = out.get(s, 0) + 1
     return out
-
-
-def finite_or_none(x: float) -> float | None:
-    return None if x is None or not math.isfinite(x) else x

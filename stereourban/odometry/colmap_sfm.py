@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,8 +51,6 @@ def reconstruct(clip: RectifiedClip, spans: list[list[float]], s: ColmapSettings
                 ) -> tuple[list[dict], dict]:
     """Segments [{"t", "poses", "end"}] (camera-to-world of the left eye, first = identity) and
     figures (frames used, registered, reprojection error, seconds per step)."""
-    import time
-
     import pycolmap
 
     pycolmap.logging.minloglevel = 1  # warnings and errors only: COLMAP's per-image INFO lines drown the bars

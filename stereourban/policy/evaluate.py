@@ -32,37 +32,34 @@ def labels(shards: Path, split: str) -> dict[str, Any]:
             "scenarios": [list(r["scenarios"]) for r in rows], "horizon": H}
 
 
-@torch.no_grad()
+class _Predictor:
+    """One loaded policy and its prediction loop; as a Ray actor, the checkpoint loads once per worker."""
+
+    def __init__(self, ckpt: str | Path, device: str = "auto", backbone: torch.nn.Module | None = None):
+        self.dev = pick_device(device)
+        self.model, self.meta = checkpoint.load(ckpt, str(self.dev), backbone=backbone)
+
+    @torch.no_grad()
+    def predict(self, shards: str | Path, split: str, indices: list[int] | None = None,
+                batch_size: int = 16) -> tuple[np.ndarray, np.ndarray]:
+        """(waypoints (S, H, 2), arrival probabilities (S,)) of the split's rows (or of ``indices``)."""
+        shards = Path(shards)
+        reduce = int(self.meta["extra"].get("reduce", 0)) or _reduce_for(self.model, shards)
+        ds = dataset_for(shards, split, self.model.cfg, reduce)
+        if indices is not None:
+            ds = torch.utils.data.Subset(ds, indices)
+        preds, probs = [], []
+        for b in torch.utils.data.DataLoader(ds, batch_size=batch_size, collate_fn=collate):
+            wp, logit = forward(self.model, to_device(b, self.dev))
+            preds.append(wp.cpu().numpy()), probs.append(torch.sigmoid(logit).cpu().numpy())
+        if not preds:
+            return np.zeros((0, self.model.cfg.horizon, 2)), np.zeros(0)
+        return np.concatenate(preds), np.concatenate(probs)
+
+
 def predict(ckpt: str | Path, shards: Path, split: str, device: str = "auto", batch_size: int = 16,
             backbone: torch.nn.Module | None = None) -> tuple[np.ndarray, np.ndarray]:
-    dev = pick_device(device)
-    model, meta = checkpoint.load(ckpt, str(dev), backbone=backbone)
-    reduce = int(meta["extra"].get("reduce", 0)) or _reduce_for(model, shards)
-    ds = dataset_for(shards, split, model.cfg, reduce)
-    preds, probs = [], []
-    for b in torch.utils.data.DataLoader(ds, batch_size=batch_size, collate_fn=collate):
-        wp, logit = forward(model, to_device(b, dev))
-        preds.append(wp.cpu().numpy()), probs.append(torch.sigmoid(logit).cpu().numpy())
-    H = model.cfg.horizon
-    return (np.concatenate(preds) if preds else np.zeros((0, H, 2)), np.concatenate(probs) if probs else np.zeros(0))
-
-
-class _Predictor:
-    """A Ray actor holding one loaded policy: the checkpoint loads once per worker."""
-
-    def __init__(self, ckpt: str, device: str):
-        self.dev = pick_device(device)
-        self.model, self.meta = checkpoint.load(ckpt, str(self.dev))
-
-    def predict(self, shards: str, split: str, indices: list[int]) -> tuple[np.ndarray, np.ndarray]:
-        reduce = int(self.meta["extra"].get("reduce", 0)) or _reduce_for(self.model, Path(shards))
-        ds = torch.utils.data.Subset(dataset_for(Path(shards), split, self.model.cfg, reduce), indices)
-        preds, probs = [], []
-        with torch.no_grad():
-            for b in torch.utils.data.DataLoader(ds, batch_size=16, collate_fn=collate):
-                wp, logit = forward(self.model, to_device(b, self.dev))
-                preds.append(wp.cpu().numpy()), probs.append(torch.sigmoid(logit).cpu().numpy())
-        return np.concatenate(preds), np.concatenate(probs)
+    return _Predictor(ckpt, device, backbone).predict(shards, split, batch_size=batch_size)
 
 
 def predict_on_ray(ckpt: str | Path, shards: Path, split: str, device: str = "auto", actors: int = 2,

@@ -13,7 +13,7 @@ width, H future waypoints. Positions are metres in the current ground plane, div
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn as nn
@@ -261,7 +261,3 @@ def policy_loss(wp: torch.Tensor, arrival_logit: torch.Tensor, future: torch.Ten
     l_dir = ((1 - cos) * moving).sum() / moving.sum().clamp(min=1)
     total = w.waypoints * l_wp + w.arrived * l_arr + w.direction * l_dir
     return {"loss": total, "wp": l_wp, "arrived": l_arr, "dir": l_dir}
-
-
-def config_dict(cfg: PolicyConfig) -> dict:
-    return asdict(cfg)

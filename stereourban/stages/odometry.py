@@ -118,6 +118,10 @@ def track_clip(clip: RectifiedClip, spans: list[list[float]], cfg) -> tuple[list
     return segments, quality
 
 
+def _long_enough(segment: dict, cfg) -> bool:
+    return segment["t"][-1] - segment["t"][0] >= cfg.min_segment_s - 1e-6
+
+
 def _describe(segments: list[dict]) -> list[str]:
     return [f"{s['t'][0]:.2f}-{s['t'][-1]:.2f} s ({s['end']})" for s in segments]
 
@@ -137,24 +141,21 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     ws, cfg = ctx.workspace, ctx.config.odometry
     clip = RectifiedClip(ws.clip_dir(task.item))
     spans = read_json(clip.root / "filter.json")["spans"]
-    ws.odometry_dir().mkdir(parents=True, exist_ok=True)
+    d = ws.odometry_dir()
+    d.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     method, extra = cfg.method, {}
     if method == "stereo-vo":
         segments, quality = track_clip(clip, spans, cfg)
-        if cfg.fallback == "colmap" and not any(s["t"][-1] - s["t"][0] >= cfg.min_segment_s - 1e-6 for s in segments):
+        if cfg.fallback == "colmap" and not any(_long_enough(s, cfg) for s in segments):
             # stereo-vo kept nothing of this clip: reconstruct it with pycolmap instead
             why = "; ".join(_describe(segments)) or "nothing tracked"
-            segments, quality, cfig = colmap_clip(clip, spans, cfg, ws.odometry_dir())
-            method, extra = "colmap", {"fallback_from": f"stereo-vo: {why[:300]}", "colmap": cfig}
-    else:
-        segments, quality, cfig = colmap_clip(clip, spans, cfg, ws.odometry_dir())
-        extra = {"colmap": cfig}
+            method, extra = "colmap", {"fallback_from": f"stereo-vo: {why[:300]}"}
+    if method == "colmap":
+        segments, quality, extra["colmap"] = colmap_clip(clip, spans, cfg, d)
     seconds = time.perf_counter() - t0
-    long_enough = [s["t"][-1] - s["t"][0] >= cfg.min_segment_s - 1e-6 for s in segments]
-    kept = [s for s, ok in zip(segments, long_enough) if ok]
-    dropped = _describe([s for s, ok in zip(segments, long_enough) if not ok])
-    d = ws.odometry_dir()
+    kept = [s for s in segments if _long_enough(s, cfg)]
+    dropped = _describe([s for s in segments if not _long_enough(s, cfg)])
     old = set(tum_paths(ws, task.item))
     names = [f"{task.item}.tum"] if len(kept) == 1 and len(segments) == 1 else \
         [f"{task.item}.{i + 1}.tum" for i in range(len(kept))]
@@ -183,4 +184,5 @@ def run(task: Task, ctx: StageContext) -> Outcome:
 
 
 STAGE = Stage("odometry", "clip", _tasks, run, _complete,
-              help="Metric trajectories of the kept spans by stereo visual odometry (TUM files).", check=_check)
+              help="Metric trajectories of the kept spans by stereo visual odometry, pycolmap as the fallback (TUM files).",
+              check=_check)

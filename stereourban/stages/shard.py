@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import time
 from collections import deque
 from pathlib import Path
@@ -31,7 +32,8 @@ from ..config import ConfigError, PipelineConfig, ShardConfig
 from ..dataset import depth as depthmod
 from ..dataset.labels import ArrivalRule, Trajectory, choose_label_frames, estimate_up, make_label, row_seed
 from ..dataset.people import DetectorUnavailable, PeopleSettings, make_detector, people_tags
-from ..dataset.shards import SCENARIOS, label_stats, pack, read_dataset, scenario_counts, split_of, write_part
+from ..dataset.shards import (SCENARIOS, SCHEMA_VERSION, label_stats, pack, read_dataset, scenario_counts, split_of,
+                              write_part)
 from ..dataset.tracks import grid, track_back
 from ..executor import Filtered, ItemFailed, Outcome, Stage, StageContext, Task
 from ..geometry.poses import read_tum
@@ -50,6 +52,11 @@ def part_path(ws: Workspace, clip_id: str) -> Path:
 def arrival_rule(cfg: ShardConfig) -> ArrivalRule:
     return ArrivalRule(cfg.arrival, cfg.arrived_prob, tuple(cfg.arrived_steps), tuple(cfg.far_steps),
                        cfg.arrive_radius_m, cfg.arrive_within, tuple(cfg.target_steps))
+
+
+def future_steps_needed(cfg: ShardConfig) -> int:
+    """Label steps of future a row needs: its waypoints, and every outcome of the sub-goal draw."""
+    return max(cfg.horizon, arrival_rule(cfg).min_future_steps())
 
 
 def people_settings(cfg: ShardConfig) -> PeopleSettings:
@@ -122,7 +129,7 @@ def build_rows(clip: RectifiedClip, clip_id: str, video_id: str, segments: list[
     step = 1.0 / cfg.rate_hz
     stride = cfg.stride_s or step
     rule = arrival_rule(cfg)
-    need = max(cfg.horizon, rule.min_future_steps())
+    need = future_steps_needed(cfg)
     cal, fr = clip.calib, clip.frames
     fx, fy, cx, cy = cal["K"]
     W, H = cal["width"], cal["height"]
@@ -163,7 +170,7 @@ def build_rows(clip: RectifiedClip, clip_id: str, video_id: str, segments: list[
     rows: list[dict] = []
     todo = deque(plans)
     t0 = time.perf_counter()
-    for pos, (_, ts, left, right) in enumerate(clip.pairs()):
+    for pos, (_, _, left, right) in enumerate(clip.pairs()):
         timer.add("decode", t0)
         if pos > last_needed:
             break
@@ -204,7 +211,7 @@ def build_rows(clip: RectifiedClip, clip_id: str, video_id: str, segments: list[
                              cfg.turn_deg, cfg.detour_deg)
             crossing = _crossing(filter_json or {}, t)
             tags = lab.tags + people_tags(boxes, W, H, cfg.people.crowd_min, cfg.people.proximity_area_px)
-            if crossing == crossing and crossing >= 0.5:
+            if not math.isnan(crossing) and crossing >= 0.5:
                 tags.append("crossing")
             tags = [s for s in SCENARIOS if s in tags] or ["other"]
             areas = boxes[:, 2] * boxes[:, 3] if len(boxes) else np.zeros(1)
@@ -223,7 +230,7 @@ def build_rows(clip: RectifiedClip, clip_id: str, video_id: str, segments: list[
                 "tracks_xy": txy.ravel().tolist(), "tracks_vis": tvis.ravel().tolist(),
                 "target_step": lab.target_step, "people": int(len(boxes)),
                 "people_max_area_px": float(areas.max()), "crossing_prob": crossing, "up": up.tolist()})
-        for k in [k for k in jpeg_at if todo and k < min(todo[0][4])]:
+        for k in [k for k in jpeg_at if todo and k < todo[0][4][0]]:  # older than the next row's context
             jpeg_at.pop(k)
             depth_at.pop(k, None)
         t0 = time.perf_counter()
@@ -246,7 +253,7 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     out = part_path(ws, task.item)
     if not rows:
         out.unlink(missing_ok=True)
-        span = f"{cfg.context - 1} steps of context and {max(cfg.horizon, arrival_rule(cfg).min_future_steps())} of future"
+        span = f"{cfg.context - 1} steps of context and {future_steps_needed(cfg)} of future"
         raise Filtered(f"no segment is long enough for a label ({span} at {cfg.rate_hz:g} Hz)")
     sha = write_part(out, rows, cfg.compression_level)
     tags = scenario_counts([r["scenarios"] for r in rows])
@@ -256,10 +263,13 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     return Outcome(figures=figures)
 
 
-def _pack_key(cfg: ShardConfig, parts: list[tuple[str, str, str]]) -> str:
+def _pack_key(cfg: ShardConfig, parts: list[tuple[str, str, str]], record: dict) -> str:
+    """What the packed folder depends on: the parts, the packing settings, and the record's
+    own inputs (a corrected licence in the manifest must reach _dataset.json)."""
     settings = {k: getattr(cfg, k) for k in ("splits", "val_videos", "test_videos", "target_mb", "row_group_rows",
                                               "compression_level", "seed")}
-    blob = json.dumps({"settings": settings, "parts": parts, "schema": 1}, sort_keys=True)
+    blob = json.dumps({"settings": settings, "parts": parts, "record": record, "schema": SCHEMA_VERSION},
+                      sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -274,7 +284,12 @@ def finalize(sources: list[Source], ctx: StageContext) -> str:
                    and part_path(ws, e.item).is_file()]
     splits = {v: split_of(v, tuple(cfg.splits), cfg.seed, cfg.val_videos, cfg.test_videos) for v in by_video}
     parts = sorted((e.item, splits[e.video_id], e.figures.get("sha256", "")) for e in entries)
-    key = _pack_key(cfg, parts)
+    used = sorted({e.video_id for e in entries})
+    inputs = {"name": ctx.config.name,
+              "sources": [{"video_id": v, "url": by_video[v].url, "title": by_video[v].title,
+                           "license": by_video[v].license, "city": by_video[v].city, "split": splits[v]} for v in used],
+              "crossing_source": "qwen2vl" if "qwen2vl" in ctx.config.filter.scorers else "none (no scorer answers)"}
+    key = _pack_key(cfg, parts, inputs)
     out = ws.root / "shards"
     try:
         old = read_dataset(out)
@@ -284,18 +299,15 @@ def finalize(sources: list[Source], ctx: StageContext) -> str:
         pass
     tables = {s: [pq.read_table(part_path(ws, c), columns=["future_xy", "target_xy", "arrived", "people", "scenarios"])
                   for c, sp, _ in parts if sp == s] for s in ("train", "val", "test")}
-    used = sorted({e.video_id for e in entries})
     meta = {
-        "name": ctx.config.name, "created_by": "stereourban shard", "pack_key": key,
-        "config": dataclasses.asdict(cfg), "image_size": None,
-        "sources": [{"video_id": v, "url": by_video[v].url, "title": by_video[v].title, "license": by_video[v].license,
-                     "city": by_video[v].city, "split": splits[v]} for v in used],
+        "name": inputs["name"], "created_by": "stereourban shard", "pack_key": key,
+        "config": dataclasses.asdict(cfg), "image_size": None, "sources": inputs["sources"],
         "counts": {s: sum(t.num_rows for t in tables[s]) for s in tables},
         "clips": {s: sum(1 for _, sp, _ in parts if sp == s) for s in tables},
         "scenarios": {s: scenario_counts([tags for t in tables[s] for tags in t["scenarios"].to_pylist()])
                       for s in tables},
         "label_stats": {s: label_stats(tables[s], cfg.horizon) for s in tables},
-        "crossing_source": "qwen2vl" if "qwen2vl" in ctx.config.filter.scorers else "none (no scorer answers)",
+        "crossing_source": inputs["crossing_source"],
     }
     if entries:
         cal = RectifiedClip(ws.clip_dir(entries[0].item)).calib
