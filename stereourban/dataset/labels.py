@@ -13,6 +13,7 @@ that of the nearest video frame.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 
@@ -199,8 +200,6 @@ def make_label(traj: Trajectory, up: np.ndarray, time: float, past_times: np.nda
 def row_seed(seed: int, clip_id: str, frame_index: int) -> np.random.Generator:
     """A generator that depends only on (seed, clip, frame): rows are reproducible whatever
     the order or the machine they are built on."""
-    import hashlib
-
     h = hashlib.sha256(f"{seed}:{clip_id}:{frame_index}".encode()).digest()
     return np.random.default_rng(int.from_bytes(h[:8], "little"))
 

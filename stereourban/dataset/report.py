@@ -86,17 +86,20 @@ def contact_sheet(shards_dir: str | Path, out_png: str | Path, n: int = 8, split
     files = shard_files(shards_dir, split)
     cols_needed = ["clip_id", "timestamp_s", "left_jpeg", "intrinsics", "pose", "up", "past_xy", "future_xy",
                    "target_xy", "arrived", "scenarios", "depth_png"]
-    total = sum(pq.read_metadata(f).num_rows for f in files)
+    handles = [pq.ParquetFile(f) for f in files]
+    total = sum(h.metadata.num_rows for h in handles)
     if total == 0:
         raise ValueError(f"{shards_dir}: no rows to draw")
     want = set(np.linspace(0, total - 1, min(n, total)).round().astype(int).tolist())
     tiles, seen = [], 0
-    for f in files:
-        t = pq.read_table(f, columns=cols_needed)
-        for i in range(t.num_rows):
-            if seen + i in want:
-                tiles.append(_tile({c: t[c][i].as_py() for c in cols_needed}))
-        seen += t.num_rows
+    for pf in handles:  # read only the row groups that hold a chosen row, never whole shards
+        for g in range(pf.metadata.num_row_groups):
+            rows_in = pf.metadata.row_group(g).num_rows
+            picked = [i - seen for i in range(seen, seen + rows_in) if i in want]
+            if picked:
+                t = pf.read_row_group(g, columns=cols_needed)
+                tiles += [_tile({c: t[c][i].as_py() for c in cols_needed}) for i in picked]
+            seen += rows_in
     h, w = tiles[0].shape[:2]
     rows = (len(tiles) + cols - 1) // cols
     sheet = np.full((rows * h, min(cols, len(tiles)) * w, 3), 255, np.uint8)

@@ -32,6 +32,7 @@ def track_back(frames: list[np.ndarray], query: np.ndarray, keep: list[int], fb_
     h, w = frames[-1].shape[:2]
     pos = query.astype(np.float32).copy()
     vis = np.ones(len(pos), bool)
+    wanted = set(keep)
     at: dict[int, tuple[np.ndarray, np.ndarray]] = {n - 1: (pos.copy(), vis.copy())}
     first = min(keep)
     for i in range(n - 1, first, -1):
@@ -42,7 +43,8 @@ def track_back(frames: list[np.ndarray], query: np.ndarray, keep: list[int], fb_
             ok &= inside
             pos[idx[ok]] = nxt[ok]
             vis[idx[~ok]] = False
-        at[i - 1] = (np.where(vis[:, None], pos, 0).astype(np.float32), vis.copy())
+        if i - 1 in wanted:
+            at[i - 1] = (np.where(vis[:, None], pos, 0).astype(np.float32), vis.copy())
     xy = np.stack([at[k][0] for k in keep])
     v = np.stack([at[k][1] for k in keep])
     xy[~v] = 0

@@ -58,17 +58,21 @@ def load(path: str | Path, device: str = "cpu", backbone: torch.nn.Module | None
     """(model in eval mode, metadata). ``backbone`` replaces the configured one (tests: a tiny DINOv2)."""
     p = resolve(path)
     meta = read_meta(p)
-    cfg = PolicyConfig(**meta["config"])
-    model = Policy(cfg, backbone=backbone)
-    tensors = load_file(str(p), device=device)
+    model = Policy(PolicyConfig(**meta["config"]), backbone=backbone)
+    load_weights(p, model, device)
+    model.to(device).eval()
+    meta["path"] = str(p)
+    return model, meta
+
+
+def load_weights(path: Path, model: Policy, device: str = "cpu") -> None:
+    """The checkpoint's weights into ``model`` (of the same config)."""
+    tensors = load_file(str(path), device=device)
     state = {k[len("model/"):]: v for k, v in tensors.items() if k.startswith("model/")}
     missing, unexpected = model.load_state_dict(state, strict=False)
     frozen = [k for k in missing if k.startswith("backbone.dino.")]  # a frozen DINOv2 is saved too, but allow its absence
     if [k for k in missing if k not in frozen] or unexpected:
-        raise ValueError(f"{p}: weights do not fit the model (missing {missing[:5]}, unexpected {unexpected[:5]})")
-    model.to(device).eval()
-    meta["path"] = str(p)
-    return model, meta
+        raise ValueError(f"{path}: weights do not fit the model (missing {missing[:5]}, unexpected {unexpected[:5]})")
 
 
 def load_optimizer(path: Path, optimizer: torch.optim.Optimizer) -> None:

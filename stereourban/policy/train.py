@@ -169,12 +169,10 @@ def train(shards: str | Path, run_dir: str | Path, tc: TrainConfig, mc: PolicyCo
     opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
     step = 0
     latest = sorted(ck_dir.glob("step-*.safetensors"))
-    if latest:
-        m, meta = checkpoint.load(latest[-1], str(device), backbone=backbone)
-        model.load_state_dict(m.state_dict())
-        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=tc.lr, weight_decay=tc.weight_decay)
+    if latest:  # resume: the last checkpoint's weights, optimizer state and step
+        checkpoint.load_weights(latest[-1], model, str(device))
         checkpoint.load_optimizer(latest[-1], opt)
-        step = meta["step"]
+        step = checkpoint.read_meta(latest[-1])["step"]
     metrics_path = run / "metrics.jsonl"
     sampler = GroupedSampler(ds, seed=tc.seed)
     loader = torch.utils.data.DataLoader(ds, batch_size=tc.batch_size, sampler=sampler, num_workers=tc.num_workers,
