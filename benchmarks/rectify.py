@@ -113,7 +113,7 @@ def stage_vs_decode(media: str, clip_s: float | None = None) -> dict:
         t0 = time.perf_counter()
         figs = rectify_clip(media, p, plan, RectifyConfig(), Path(d), 0.063, False)
         wall = time.perf_counter() - t0
-    return {"source": f"{p['width']}x{p['height']} @ {p['fps']:g} fps", "clip_s": round(plan.end_s - plan.start_s, 2),
+    return {"source": f"{p['width']}x{p['height']} {p['codec']} @ {p['fps']:g} fps", "clip_s": round(plan.end_s - plan.start_s, 2),
             "frames_out": figs["frames"], "decode_only_s": round(decode, 2), "rectify_s": round(wall, 2),
             "ratio": round(wall / decode, 2), "estimate_s": figs["estimate_seconds"],
             "misalignment_deg": figs["misalignment"]["euler_xyz_deg"]}
@@ -133,7 +133,7 @@ def loop_source(src: Path, out: Path, times: int) -> Path:
         ist = i.streams.video[0]
         span = None
         with av.open(str(tmp), "w", format="mp4") as o:
-            ost = o.add_stream_from_template(ist)
+            ost = o.add_stream_from_template(ist, opaque=True)  # a remux: no encoder needed
             for k in range(times):
                 i.seek(0, stream=ist)
                 last = 0
@@ -171,6 +171,39 @@ def make_uhd_source(src: Path, out: Path, seconds: float = 12.0) -> Path:
                 if f.time >= seconds:
                     break
                 w.write(cv2.resize(f.to_ndarray(format="rgb24"), (3840, 2160), interpolation=cv2.INTER_LINEAR))
+        spherical.inject(tmp, "sbs", (0.0, 0.0, 0.25, 0.25))
+    return out
+
+
+def make_av1_source(src: Path, out: Path, seconds: float = 12.0, kbps: int = 12000) -> Path:
+    """A source like the 4K VR180 stream yt-dlp fetches from YouTube by default: AV1 (SVT-AV1,
+    random access, ~12 Mb/s, keyframes every 5 s), 3840x1920 side by side (1920 px eyes),
+    decoded by libdav1d. ``src``'s 960 px eyes upscaled 2x."""
+    import av
+
+    from stereourban.video import spherical
+    from stereourban.workspace import atomic_path
+
+    if out.is_file():
+        return out
+    with av.open(str(src)) as c, atomic_path(out) as tmp:
+        s = c.streams.video[0]
+        fps = Fraction(s.average_rate).limit_denominator(1001)
+        with av.open(str(tmp), "w", format="mp4") as o:
+            st = o.add_stream("libsvtav1", rate=fps)
+            st.width, st.height, st.pix_fmt = 3840, 1920, "yuv420p"
+            st.bit_rate = kbps * 1000
+            st.options = {"preset": "9", "svtav1-params": f"keyint={int(5 * fps)}"}
+            for i, f in enumerate(c.decode(s)):
+                if f.time >= seconds:
+                    break
+                yuv = cv2.resize(f.to_ndarray(format="yuv420p"), (3840, 2880), interpolation=cv2.INTER_LINEAR)
+                frame = av.VideoFrame.from_ndarray(yuv, format="yuv420p")
+                frame.pts, frame.time_base = i, 1 / fps
+                for pkt in st.encode(frame):
+                    o.mux(pkt)
+            for pkt in st.encode():
+                o.mux(pkt)
         spherical.inject(tmp, "sbs", (0.0, 0.0, 0.25, 0.25))
     return out
 

@@ -5,7 +5,9 @@ alternatives and the decode floor in the same run, as JSON (benchmarks/report.js
   the same eye and view, ms per eye and speed-ups (targets: >= 3x v360, >= 20x e2p), with
   the views' agreement; at the default 960 px eye -> 640x480 and at 2880 px -> 960x720.
 - rectify_stage: the whole stage on a clip vs a decode-only pass of the same clip (target
-  <= 1.3x), on the sample (1920x960) and on a YouTube-like 3840x2160 source.
+  <= 1.3x): on the sample (1920x960 H.264 from x264 ultrafast: the cheapest decode there is,
+  so the worst case for the ratio), on a 3840x2160 H.264 source, and on a source like the 4K
+  VR180 stream yt-dlp picks from YouTube (AV1, 3840x1920, ~12 Mb/s, decoded by libdav1d).
 - rectify_memory: peak RSS for a 3 s and a 12 s clip (flat: no clip held in memory).
 - odometry: stereo VO frames/s (alone and with decoding; target >= 30 at 640x480) and its
   accuracy against ground truth (evo, SE(3)), with and without bundle adjustment, on the
@@ -103,8 +105,10 @@ def main() -> None:
     # at the default clip length (60 s): the sources looped without re-encoding
     long_sample = rb.loop_source(sample, Path("data/bench/sample-60s.mp4"), 5)
     long_uhd = rb.loop_source(uhd, Path("data/bench/uhd-60s.mp4"), 5)
+    av1 = rb.make_av1_source(sample, Path("data/bench/av1-3840x1920.mp4"))
+    long_av1 = rb.loop_source(av1, Path("data/bench/av1-60s.mp4"), 5)
     report["rectify_stage"] = [rb.stage_vs_decode(str(sample)), rb.stage_vs_decode(str(long_sample)),
-                               rb.stage_vs_decode(str(long_uhd))]
+                               rb.stage_vs_decode(str(long_uhd)), rb.stage_vs_decode(str(long_av1))]
     report["rectify_memory"] = rb.memory_vs_length(str(sample))
     from benchmarks import odometry as ob
 
