@@ -1,5 +1,10 @@
 """Odometry benchmark: stereo VO speed (frames/s without and with decoding) and accuracy
-(evo ATE / scale / RPE against the renderer's ground truth), with and without the windowed BA."""
+(evo ATE / scale / RPE against the renderer's ground truth), with and without the windowed BA,
+and the pycolmap fallback beside it.
+
+Clips: the sample's walk and crowd, plus four more renders of the same presets with other
+seeds (``data/bench/vo``, made once: about ten minutes), because one clip's scale error moves
+by a few tenths of a percent with any small change: a mean over six says more than any one."""
 
 from __future__ import annotations
 
@@ -10,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 
-def bench_clip(clip_dir: Path, gt_tum: Path) -> list[dict]:
+def bench_clip(clip_dir: Path, gt_tum: Path, colmap: bool = True) -> list[dict]:
     from stereourban.clips import RectifiedClip
     from stereourban.config import OdometryConfig
     from stereourban.geometry.poses import write_tum
@@ -44,6 +49,8 @@ def bench_clip(clip_dir: Path, gt_tum: Path) -> list[dict]:
                     "ate_pct_of_length": round(acc["ate_se3_pct_of_length"], 3), "ate_m": round(acc["ate_se3_rmse_m"], 4),
                     "scale_error_pct": round(acc["scale_error_pct"], 3), "rpe_m_per_m": round(acc.get("rpe_m_per_m", np.nan), 4),
                     "path_length_m": acc["path_length_m"]})
+    if not colmap:
+        return out
     # the pycolmap fallback on the same clip: the whole reconstruction (decode, SIFT, matching, mapping)
     from stereourban.odometry.colmap_sfm import ColmapSettings, reconstruct
 
@@ -65,11 +72,49 @@ def bench_clip(clip_dir: Path, gt_tum: Path) -> list[dict]:
     return out
 
 
-def bench(ws_root: Path = Path("data/sample"), gt_dir: Path = Path("data/sample-source")) -> list[dict]:
+EXTRA = {"walk-11": dict(preset="walk", seed=11), "crowd-12": dict(preset="crowd", seed=12, eye_height=1080),
+         "walk-13": dict(preset="walk", seed=13), "crowd-14": dict(preset="crowd", seed=14)}
+
+
+def extra_clips(root: Path = Path("data/bench/vo")) -> list[tuple[Path, Path]]:
+    """Render and rectify (through the rectify stage's own function, misalignment estimated)
+    the extra clips that are missing; (clip folder, ground truth) of each."""
+    from stereourban.config import RectifyConfig
+    from stereourban.stages.rectify import plan_clips, rectify_clip
+    from stereourban.synth.video import SynthConfig, render_video
+    from stereourban.video.probe import probe
+    from stereourban.workspace import atomic_dir
+
+    out = []
+    for vid, kw in EXTRA.items():
+        mp4 = root / f"{vid}.mp4"
+        if not mp4.is_file():
+            render_video(SynthConfig(seconds=12.0, **kw), root, vid, jobs=2, progress=False)
+        clip = root / "clips" / f"{vid}-c000"
+        if not (clip / "rectified.mp4").is_file():
+            p = probe(mp4).to_dict()
+            plan = plan_clips(vid, p["duration_s"], p["fps"], 60.0, 1.0, 10.0)[0][0]
+            with atomic_dir(clip) as tmp:
+                rectify_clip(str(mp4), p, plan, RectifyConfig(), tmp, 0.063, False)
+        out.append((clip, root / f"{vid}.gt" / "left.tum"))
+    return out
+
+
+def bench(ws_root: Path = Path("data/sample"), gt_dir: Path = Path("data/sample-source"), extra: bool = True) -> dict:
+    clips = [(ws_root / "clips" / f"{v}-c000", gt_dir / f"{v}.gt" / "left.tum") for v in ("walk-01", "crowd-01")]
+    clips = [(c, g) for c, g in clips if (c / "rectified.mp4").is_file() and g.is_file()]
+    if extra:
+        clips += extra_clips()
     rows = []
-    for vid in ("walk-01", "crowd-01"):
-        clip = ws_root / "clips" / f"{vid}-c000"
-        gt = gt_dir / f"{vid}.gt" / "left.tum"
-        if (clip / "rectified.mp4").is_file() and gt.is_file():
-            rows += bench_clip(clip, gt)
-    return rows
+    for i, (clip, gt) in enumerate(clips):
+        rows += bench_clip(clip, gt, colmap=i < 2)  # the fallback (90 s a clip) on the sample's two
+    summary = {}
+    for ba in (False, True):
+        sel = [r for r in rows if r.get("bundle_adjustment") is ba]
+        if sel:
+            summary[f"ba_{'on' if ba else 'off'}"] = {
+                "clips": len(sel), **{f"mean_{k}": round(float(np.mean([r[k] for r in sel])), 3)
+                                      for k in ("ate_pct_of_length", "scale_error_pct", "rpe_m_per_m", "vo_fps")},
+                "max_scale_error_pct": round(float(max(r["scale_error_pct"] for r in sel)), 3),
+                "max_ate_pct_of_length": round(float(max(r["ate_pct_of_length"] for r in sel)), 3)}
+    return {"clips": rows, "summary": summary}

@@ -10,8 +10,10 @@ alternatives and the decode floor in the same run, as JSON (benchmarks/report.js
   VR180 stream yt-dlp picks from YouTube (AV1, 3840x1920, ~12 Mb/s, decoded by libdav1d).
 - rectify_memory: peak RSS for a 3 s and a 12 s clip (flat: no clip held in memory).
 - odometry: stereo VO frames/s (alone and with decoding; target >= 30 at 640x480) and its
-  accuracy against ground truth (evo, SE(3)), with and without bundle adjustment, on the
-  sample's clips (run `make stages` first).
+  accuracy against ground truth (evo, SE(3); targets 0.5 % ATE and scale), with and without
+  bundle adjustment, on the sample's two clips (run `make stages` first) and four more renders
+  (made once into data/bench/vo), with the mean and worst over all; the pycolmap fallback on
+  the sample's two.
 - shards: shard writing on the sample's clips (rows/s, MB/s, time shares of decoding, JPEG,
   depth, tracks, people detection, Parquet) and random-access reading through the PyTorch
   dataset with 0 and 2 workers (run `make stages` first).
@@ -134,7 +136,7 @@ def main() -> None:
         print(f"rectify stage on {e['source']}: {e['rectify_s']} s vs decode-only {e['decode_only_s']} s = {e['ratio']}x")
     m = report["rectify_memory"]
     print(f"rectify memory: {m} (long/short {m['ratio_long_over_short']})")
-    for o in report["odometry"]:
+    for o in report["odometry"]["clips"]:
         if o.get("method") == "colmap":
             print(f"odometry {o['clip']} (colmap fallback): {o['registered']}/{o['frames']} frames registered in "
                   f"{o['seconds']} s ({o['fps']} frames/s); ATE {o.get('ate_pct_of_length')}%, scale error "
@@ -143,6 +145,8 @@ def main() -> None:
         print(f"odometry {o['clip']} (BA {'on' if o['bundle_adjustment'] else 'off'}): {o['vo_fps']} frames/s VO, "
               f"{o['with_decode_fps']} with decoding; ATE {o['ate_pct_of_length']}% of {o['path_length_m']:.1f} m, "
               f"scale error {o['scale_error_pct']}%, RPE {o['rpe_m_per_m']} m/m")
+    for k, v in report["odometry"]["summary"].items():
+        print(f"odometry {k} over {v['clips']} clips: {v}")
     for c in report.get("shards_write", {}).get("clips", []):
         print(f"shard writing {c['clip']}: {c['rows']} rows, {c['rows_per_s']} rows/s, {c['mb_per_s']} MB/s, "
               f"time shares {c['time_share']}")

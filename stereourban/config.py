@@ -157,10 +157,10 @@ class OdometryConfig:
     pnp_reproj_px: float = 1.5  # RANSAC inlier threshold
     min_inliers: int = 30  # fewer PnP inliers: tracking lost, the segment ends
     min_inlier_ratio: float = 0.3
-    keyframe_every: int = 4  # frames between keyframes (at most)
+    keyframe_every: int = 3  # frames between keyframes (at most); each keyframe runs the BA
     keyframe_min_tracked: int = 250  # or when fewer tracks are left
-    bundle_adjustment: bool = False  # windowed stereo BA of the recent keyframes (see README: off by default)
-    ba_window: int = 6
+    bundle_adjustment: bool = True  # windowed stereo BA of the recent keyframes (odometry/ba.py)
+    ba_window: int = 6  # keyframes in the window (the oldest is held fixed)
 
 
 @dataclass

@@ -56,10 +56,10 @@ def test_trajectory_is_metric_and_follows_the_tum_conventions(walk):
     # walking forward along the camera's +z (OpenCV axes): z grows, x stays small
     assert traj.positions_xyz[20, 2] > 2.0 and abs(traj.positions_xyz[20, 0]) < 0.5
     r = evaluate_tum(tum, mp4.with_suffix(".gt") / "left.tum")
-    assert r["ate_se3_pct_of_length"] < 1.0, r
-    # what the stage reaches today; the odometry issue's target (0.5 %) is met on the sample's
-    # 12 s clips (0.05-0.09 %) but not yet on every short clip: see the closing note
-    assert r["scale_error_pct"] < 3.0, r
+    # a 6 s, 7 m test clip (the benchmark's targets, 0.5 % each, hold on 12 s clips: `make bench`
+    # has 0.1-0.2 % ATE and 0.1-0.45 % scale error over six of them); here 0.35 % and 1.2 %
+    assert r["ate_se3_pct_of_length"] < 0.75, r
+    assert r["scale_error_pct"] < 2.0, r
     q = (ctx.workspace.odometry_dir() / "walk-c000.quality.csv").read_text().splitlines()
     assert q[0] == "timestamp_s,segment,tracked,inliers,inlier_ratio,reproj_px,keyframe,event" and len(q) == 61
 
@@ -71,7 +71,7 @@ def test_scale_comes_from_the_baseline(tmp_path, render, baseline):
     right = make_ctx(tmp_path / "right")
     pipeline(right, [Source("v", str(mp4), baseline_m=baseline)])
     r = evaluate_tum(right.workspace.odometry_dir() / "v-c000.tum", mp4.with_suffix(".gt") / "left.tum")
-    assert r["scale_error_pct"] < 3.0, r
+    assert r["scale_error_pct"] < 2.0, r  # 0.7-1.2 % on these 4 s clips
     # told the wrong baseline (6.3 cm), the scale moves by exactly that ratio: it comes from the
     # baseline alone, never from a guess
     wrong = make_ctx(tmp_path / "wrong")
@@ -129,7 +129,7 @@ def test_segments_shorter_than_the_horizon_are_dropped_with_the_reason(walk, tmp
     assert not list(ws.odometry_dir().glob("walk-c000*.tum"))
 
 
-def test_bundle_adjustment_brings_a_perturbed_window_to_the_noise_floor():
+def test_bundle_adjustment_reaches_the_noise_floor_and_leaves_movers_out():
     from scipy.spatial.transform import Rotation
 
     from stereourban.odometry.ba import bundle_adjust
@@ -165,6 +165,21 @@ def test_bundle_adjustment_brings_a_perturbed_window_to_the_noise_floor():
     assert err(start, X0) > 5 * noise
     assert np.median(e) < 2.0 * noise and err(out, Xo) < 2.0 * noise
     assert np.allclose(out[0], start[0])  # the gauge keyframe stays where it was
+    # metric: the adjusted camera centres match the truth to a few millimetres (scale from the baseline)
+    centres = lambda T: -np.einsum("fji,fj->fi", T[:, :3, :3], T[:, :3, 3])
+    assert np.abs(centres(out) - centres(poses)).max() < 0.005
+
+    # movers: 8 % of the points walk away between keyframes (consistent in each stereo pair, so
+    # only the motion gives them away); they are rejected and do not drag the poses
+    movers = rng.choice(P, P // 12, replace=False)
+    ul2, ur2 = ul.copy(), ur.copy()
+    for i in range(1, F):
+        rows = i * P + movers
+        ul2[rows, 1] += 4.0 * i
+        ur2[rows, 1] += 4.0 * i
+    out2, _, e2 = bundle_adjust(K, B, start, X0, of, op, ul2, ur2, np.ones(F * P, bool))
+    assert np.abs(centres(out2) - centres(poses)).max() < 0.005
+    assert np.median(e2[np.isin(op, movers) & (of > 1)]) > 3.0  # left out of the fit, not absorbed
 
 
 def test_colmap_fallback_when_stereo_vo_is_told_to_fail(walk, tmp_path):

@@ -1,22 +1,29 @@
-"""Windowed stereo bundle adjustment (scipy least squares with an analytic sparse Jacobian).
+"""Windowed stereo bundle adjustment: Levenberg-Marquardt on the Schur complement.
 
 Unknowns: the world-to-camera poses of the window's keyframes, as small updates
 ``R = exp(dtheta) R0``, ``t = t0 + dt`` (the first keyframe is held fixed: it fixes the gauge),
 and the world points they observe. Residuals: each observation's reprojection error in the
 left view and, where the point was matched across the pair, in the right view (the right
 camera sits at +baseline along x of the rectified left camera). The right view ties each
-point's depth to the known baseline, so the adjusted trajectory stays metric. Movers and
-mismatches are kept from dragging the solution by rejection between rounds (an observation
-more than ``reject_px`` off leaves the next round): with scipy's robust losses the trust
-region converged several times slower here.
+point's depth to the known baseline, so the adjusted trajectory stays metric.
+
+Why hand-written: a window has ~6 keyframes and ~1000 points, so the normal equations are a
+tiny 6F x 6F camera system once the points (independent 3 x 3 blocks) are eliminated. Solving
+that directly costs milliseconds, where a general sparse solver (scipy's least_squares) took
+about a second per window. Huber weights keep movers and mismatches from dragging the fit;
+between rounds, observations more than ``reject_px`` off leave the problem.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.sparse import csr_matrix
 from scipy.spatial.transform import Rotation
+from threadpoolctl import ThreadpoolController
+
+# The camera system's one GEMM is (6F x 3P) @ (3P x 6F): big enough that OpenBLAS wakes its
+# threads, small enough that they only spin against the decoder, OpenCV and the other stage
+# workers (measured: 2-3x slower than one thread on 2 busy cores).
+_BLAS = ThreadpoolController()
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -26,87 +33,165 @@ def _skew(v: np.ndarray) -> np.ndarray:
                      np.stack([-v[:, 1], v[:, 0], z], 1)], 1)
 
 
+class _Problem:
+    """Observations stacked as rows: the left views, then the right views (x shifted by B).
+    ``sum_by_*``: 0/1 sparse matrices that add per-observation blocks up per frame, per point
+    and per (point, frame) pair (one sparse product each, instead of dozens of bincounts)."""
+
+    def __init__(self, K, baseline, obs_frame, obs_point, uv_left, uv_right, has_right, F=0, P=0):
+        from scipy.sparse import csr_matrix
+
+        r = np.flatnonzero(has_right)
+        self.n_left = len(obs_frame)
+        self.f = np.concatenate([obs_frame, obs_frame[r]]).astype(int)
+        self.p = np.concatenate([obs_point, obs_point[r]]).astype(int)
+        self.uv = np.concatenate([uv_left, uv_right[r]]).astype(float)
+        self.shift = np.concatenate([np.zeros(len(obs_frame)), np.full(len(r), float(baseline))])
+        self.fx, self.fy, self.cx, self.cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        if F and P:
+            n, ones, cols = len(self.f), np.ones(len(self.f)), np.arange(len(self.f))
+            self.sum_by_frame = csr_matrix((ones, (self.f, cols)), shape=(F, n))
+            self.sum_by_point = csr_matrix((ones, (self.p, cols)), shape=(P, n))
+            self.sum_by_pair = csr_matrix((ones, (self.p * F + self.f, cols)), shape=(P * F, n))
+
+    def camera_points(self, R, t, X):
+        Rf = R[self.f]
+        RX = (Rf @ X[self.p][:, :, None])[:, :, 0]
+        Xc = RX + t[self.f]
+        Xc[:, 0] -= self.shift
+        return Rf, RX, Xc
+
+    def residuals(self, R, t, X) -> np.ndarray:
+        _, _, Xc = self.camera_points(R, t, X)
+        z = np.maximum(Xc[:, 2], 1e-6)
+        return np.stack([self.fx * Xc[:, 0] / z + self.cx, self.fy * Xc[:, 1] / z + self.cy], 1) - self.uv
+
+    def linearise(self, R, t, X):
+        """Residuals (n, 2) and their Jacobians by the pose update (n, 2, 6) and the point (n, 2, 3)."""
+        Rf, RX, Xc = self.camera_points(R, t, X)
+        z = np.maximum(Xc[:, 2], 1e-6)
+        res = np.stack([self.fx * Xc[:, 0] / z + self.cx, self.fy * Xc[:, 1] / z + self.cy], 1) - self.uv
+        Jproj = np.zeros((len(z), 2, 3))
+        Jproj[:, 0, 0], Jproj[:, 0, 2] = self.fx / z, -self.fx * Xc[:, 0] / z**2
+        Jproj[:, 1, 1], Jproj[:, 1, 2] = self.fy / z, -self.fy * Xc[:, 1] / z**2
+        Jc = np.concatenate([-Jproj @ _skew(RX), Jproj], axis=2)  # d exp(dtheta) R X / d dtheta = -[R X]x
+        Jp = Jproj @ Rf
+        return res, Jc, Jp
+
+
+def _inv3(H: np.ndarray) -> np.ndarray:
+    """Inverses of (P, 3, 3) symmetric matrices by cofactors (a few times faster than LAPACK per block)."""
+    a, b, c, d, e, f = H[:, 0, 0], H[:, 0, 1], H[:, 0, 2], H[:, 1, 1], H[:, 1, 2], H[:, 2, 2]
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * A + b * B + c * C
+    out = np.stack([A, B, C, B, D, E, C, E, F], 1).reshape(-1, 3, 3)
+    return out / det[:, None, None]
+
+
+def _huber(err: np.ndarray, k: float) -> np.ndarray:
+    return np.where(err <= k, 1.0, k / np.maximum(err, 1e-12))
+
+
+def _robust_cost(err: np.ndarray, w_active: np.ndarray, k: float) -> float:
+    rho = np.where(err <= k, 0.5 * err**2, k * (err - 0.5 * k))
+    return float(np.sum(rho * w_active))
+
+
+def _solve_step(prob: _Problem, res, Jc, Jp, w, F, P, lam):
+    """One damped Gauss-Newton step: eliminate the points, solve the camera system, back-substitute.
+    (Batched matmuls: several times faster than einsum for these 2 x 6 blocks.)"""
+    n = len(w)
+    JcT = np.ascontiguousarray((Jc * w[:, None, None]).transpose(0, 2, 1))  # (n, 6, 2)
+    JpT = np.ascontiguousarray((Jp * w[:, None, None]).transpose(0, 2, 1))  # (n, 3, 2)
+    r = res[:, :, None]
+    Hcc = np.asarray(prob.sum_by_frame @ (JcT @ Jc).reshape(n, 36)).reshape(F, 6, 6)
+    gc = np.asarray(prob.sum_by_frame @ (JcT @ r).reshape(n, 6))
+    Hpp = np.asarray(prob.sum_by_point @ (JpT @ Jp).reshape(n, 9)).reshape(P, 3, 3)
+    gp = np.asarray(prob.sum_by_point @ (JpT @ r).reshape(n, 3))
+    Hcp = np.asarray(prob.sum_by_pair @ (JcT @ Jp).reshape(n, 18)).reshape(P, F, 6, 3)
+    # Marquardt damping on the diagonals (scale-free: poses and points have different units)
+    for H, m in ((Hcc, 6), (Hpp, 3)):
+        i = np.arange(m)
+        H[:, i, i] = H[:, i, i] * (1 + lam) + 1e-9
+    Hpp_inv = _inv3(Hpp)
+    Y = Hcp @ Hpp_inv[:, None]  # Hcp Hpp^-1, (P, F, 6, 3)
+    S = -(Y.transpose(1, 2, 0, 3).reshape(6 * F, 3 * P) @ Hcp.reshape(P, F * 6, 3).transpose(0, 2, 1).reshape(3 * P, 6 * F))
+    for k in range(F):
+        S[6 * k:6 * k + 6, 6 * k:6 * k + 6] += Hcc[k]
+    rhs = -(gc - (Y @ gp[:, None, :, None])[..., 0].sum(0)).ravel()
+    dc = np.zeros(6 * F)
+    dc[6:] = np.linalg.solve(S[6:, 6:], rhs[6:])  # frame 0 is the gauge
+    dc = dc.reshape(F, 6)
+    HcpT_dc = (Hcp.transpose(0, 1, 3, 2) @ dc[None, :, :, None])[..., 0].sum(1)  # (P, 3)
+    dp = (Hpp_inv @ (-gp - HcpT_dc)[:, :, None])[:, :, 0]
+    return dc, dp
+
+
+def _apply(R, t, X, dc, dp):
+    R2 = Rotation.from_rotvec(dc[:, :3]).as_matrix() @ R
+    return R2, t + dc[:, 3:], X + dp
+
+
 def bundle_adjust(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points: np.ndarray,
                   obs_frame: np.ndarray, obs_point: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray,
-                  has_right: np.ndarray, reject_px: float = 3.0, rounds: int = 3,
-                  max_nfev: int = 5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  has_right: np.ndarray, reject_px: float = 3.0, rounds: int = 2, iterations: int = 4,
+                  huber_px: float = 1.0, tol: float = 1e-4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Adjust (F, 4, 4) world-to-camera poses (the first fixed) and (P, 3) points.
 
     Observations: frame index, point index, left pixel, right pixel (valid where has_right).
-    ``rounds`` re-linearisations (the rotation Jacobian is exact at each round's start).
-    Returns the poses, the points and each observation's final left reprojection error (px).
+    A point needs two observations (two keyframes, or one stereo pair) to take part; the others
+    are returned as they came. Returns the poses, the points and each observation's final
+    left reprojection error (px).
     """
-    active = np.ones(len(obs_frame), bool)
+    with _BLAS.limit(limits=1, user_api="blas"):
+        return _bundle_adjust(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left, uv_right, has_right,
+                              reject_px, rounds, iterations, huber_px, tol)
+
+
+def _bundle_adjust(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left, uv_right, has_right,
+                   reject_px, rounds, iterations, huber_px, tol):
+    F = len(poses_cw)
+    X_all = np.asarray(points, float).copy()
+    # only points with two observations take part (two keyframes, or one stereo pair),
+    # renumbered 0..P-1: the solve is sized by them
+    n_obs = np.bincount(obs_point, minlength=len(X_all)) + np.bincount(obs_point[has_right], minlength=len(X_all))
+    used = np.flatnonzero(n_obs >= 2)
+    new_id = np.full(len(X_all), -1)
+    new_id[used] = np.arange(len(used))
+    take = new_id[obs_point] >= 0
+    P = len(used)
+    prob = _Problem(K, baseline, obs_frame[take], new_id[obs_point[take]], uv_left[take], uv_right[take],
+                    has_right[take], F, P)
+    R, t, X = poses_cw[:, :3, :3].copy(), poses_cw[:, :3, 3].copy(), X_all[used]
+    active = np.ones(len(prob.f), bool)
     for _ in range(rounds):
-        a = np.flatnonzero(active)
-        poses_cw, points = _adjust_once(K, baseline, poses_cw, points, obs_frame[a], obs_point[a], uv_left[a],
-                                        uv_right[a], has_right[a], max_nfev)
-        err = _left_errors(K, poses_cw, points, obs_frame, obs_point, uv_left)
-        active = err < reject_px
-    return poses_cw, points, _left_errors(K, poses_cw, points, obs_frame, obs_point, uv_left)
-
-
-def _left_errors(K, poses_cw, points, obs_frame, obs_point, uv_left) -> np.ndarray:
-    Xc = np.einsum("nij,nj->ni", poses_cw[obs_frame, :3, :3], points[obs_point]) + poses_cw[obs_frame, :3, 3]
-    z = np.maximum(Xc[:, 2], 1e-6)
-    uv = np.stack([K[0, 0] * Xc[:, 0] / z + K[0, 2], K[1, 1] * Xc[:, 1] / z + K[1, 2]], 1)
-    return np.linalg.norm(uv - uv_left, axis=1)
-
-
-def _adjust_once(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left, uv_right, has_right, max_nfev):
-    F, P = len(poses_cw), len(points)
-    R0, t0 = poses_cw[:, :3, :3], poses_cw[:, :3, 3]
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    nf = 6 * (F - 1)
-    # stack the right-view observations after the left ones: one code path for both
-    r_idx = np.flatnonzero(has_right)
-    o_f = np.concatenate([obs_frame, obs_frame[r_idx]])
-    o_p = np.concatenate([obs_point, obs_point[r_idx]])
-    uv = np.concatenate([uv_left, uv_right[r_idx]])
-    shift = np.concatenate([np.zeros(len(obs_frame)), np.full(len(r_idx), baseline)])
-    n = len(o_f)
-    rows = np.arange(2 * n).reshape(n, 2)
-
-    def state(x):
-        d = np.vstack([np.zeros(6), x[:nf].reshape(F - 1, 6)])
-        R = Rotation.from_rotvec(d[:, :3]).as_matrix() @ R0
-        return R, t0 + d[:, 3:], x[nf:].reshape(P, 3)
-
-    def camera_points(x):
-        R, t, X = state(x)
-        RX = np.einsum("nij,nj->ni", R[o_f], X[o_p])
-        Xc = RX + t[o_f]
-        Xc[:, 0] -= shift
-        return R, RX, Xc
-
-    def residuals(x):
-        _, _, Xc = camera_points(x)
-        z = np.maximum(Xc[:, 2], 1e-6)
-        return (np.stack([fx * Xc[:, 0] / z + cx, fy * Xc[:, 1] / z + cy], 1) - uv).ravel()
-
-    def jacobian(x):
-        R, RX, Xc = camera_points(x)
-        z = np.maximum(Xc[:, 2], 1e-6)
-        Jp = np.zeros((n, 2, 3))
-        Jp[:, 0, 0], Jp[:, 0, 2] = fx / z, -fx * Xc[:, 0] / z**2
-        Jp[:, 1, 1], Jp[:, 1, 2] = fy / z, -fy * Xc[:, 1] / z**2
-        J_rot = -Jp @ _skew(RX)  # d/d(dtheta) of exp(dtheta) R X: -[R X]x (to first order)
-        J_pt = Jp @ R[o_f]
-        data, rr, cc = [J_pt.reshape(n, 6)], [np.repeat(rows, 3, axis=1)], [nf + 3 * o_p[:, None] + np.tile(np.arange(3), 2)[None, :]]
-        mov = o_f > 0
-        if mov.any():
-            Jpose = np.concatenate([J_rot[mov], Jp[mov]], axis=2)  # (m, 2, 6)
-            data.append(Jpose.reshape(-1, 12))
-            rr.append(np.repeat(rows[mov], 6, axis=1))
-            cc.append(6 * (o_f[mov] - 1)[:, None] + np.tile(np.arange(6), 2)[None, :])
-        return csr_matrix((np.concatenate([d.ravel() for d in data]),
-                           (np.concatenate([r.ravel() for r in rr]), np.concatenate([c.ravel() for c in cc]))),
-                          shape=(2 * n, nf + 3 * P))
-
-    x0 = np.concatenate([np.zeros(nf), points.ravel()])
-    res = least_squares(residuals, x0, jac=jacobian, method="trf", x_scale=1.0, max_nfev=max_nfev,
-                        xtol=1e-8, ftol=1e-6, tr_solver="lsmr")
-    R, t, X = state(res.x)
+        if not active.any() or F < 2:
+            break
+        lam = 1e-4
+        err = np.linalg.norm(prob.residuals(R, t, X), axis=1)
+        cost = _robust_cost(err, active, huber_px)
+        for _ in range(iterations):
+            res, Jc, Jp = prob.linearise(R, t, X)
+            w = _huber(np.linalg.norm(res, axis=1), huber_px) * active
+            dc, dp = _solve_step(prob, res, Jc, Jp, w, F, P, lam)
+            R2, t2, X2 = _apply(R, t, X, dc, dp)
+            err2 = np.linalg.norm(prob.residuals(R2, t2, X2), axis=1)
+            cost2 = _robust_cost(err2, active, huber_px)
+            if np.isfinite(cost2) and cost2 < cost:
+                converged = cost - cost2 < tol * cost
+                R, t, X, cost, err = R2, t2, X2, cost2, err2
+                lam = max(lam / 10, 1e-7)
+                if converged:
+                    break
+            else:
+                lam *= 10
+        # a point's observations go together: a mover is wrong in every view
+        bad = np.bincount(prob.p, err > reject_px, P) > 0
+        active = active & ~bad[prob.p]
     out = np.tile(np.eye(4), (F, 1, 1))
     out[:, :3, :3], out[:, :3, 3] = R, t
-    return out, X
+    X_all[used] = X
+    everything = _Problem(K, baseline, obs_frame, obs_point, uv_left, uv_right, np.zeros(len(obs_frame), bool))
+    left_err = np.linalg.norm(everything.residuals(R, t, X_all), axis=1)
+    return out, X_all, left_err

@@ -33,7 +33,7 @@ class VOSettings:
     pnp_reproj_px: float = 1.5
     min_inliers: int = 30
     min_inlier_ratio: float = 0.3
-    keyframe_every: int = 4
+    keyframe_every: int = 3
     keyframe_min_tracked: int = 250
     keyframe_max_translation_m: float = 0.4
     ba_window: int = 6
@@ -143,11 +143,10 @@ class StereoVO:
         if len(kfs) < 2:
             return
         ids = np.unique(np.concatenate([k.ids for k in kfs]))
-        index = {int(i): n for n, i in enumerate(ids)}
         of, op, ul, ur, hr = [], [], [], [], []
         for f, k in enumerate(kfs):
             of.append(np.full(len(k.ids), f))
-            op.append(np.array([index[int(i)] for i in k.ids], int))
+            op.append(np.searchsorted(ids, k.ids))
             ul.append(k.uv_l)
             ur.append(k.uv_r)
             hr.append(k.has_r)
