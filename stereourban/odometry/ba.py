@@ -38,7 +38,7 @@ class _Problem:
     ``sum_by_*``: 0/1 sparse matrices that add per-observation blocks up per frame, per point
     and per (point, frame) pair (one sparse product each, instead of dozens of bincounts)."""
 
-    def __init__(self, K, baseline, obs_frame, obs_point, uv_left, uv_right, has_right, F=0, P=0):
+    def __init__(self, K, baseline, obs_frame, obs_point, uv_left, uv_right, has_right, F=0, P=0, Pm=0):
         from scipy.sparse import csr_matrix
 
         r = np.flatnonzero(has_right)
@@ -52,7 +52,15 @@ class _Problem:
             n, ones, cols = len(self.f), np.ones(len(self.f)), np.arange(len(self.f))
             self.sum_by_frame = csr_matrix((ones, (self.f, cols)), shape=(F, n))
             self.sum_by_point = csr_matrix((ones, (self.p, cols)), shape=(P, n))
-            self.sum_by_pair = csr_matrix((ones, (self.p * F + self.f, cols)), shape=(P * F, n))
+            # points 0..Pm-1 are seen from several keyframes: their blocks couple cameras; the
+            # others (seen from one keyframe, as a stereo pair) only touch their own camera's block
+            m = self.p < Pm
+            self.Pm = Pm
+            self.sum_by_pair = csr_matrix((ones[m], (self.p[m] * F + self.f[m], cols[m])), shape=(Pm * F, n))
+            self.sum_by_single = csr_matrix((ones[~m], (self.p[~m] - Pm, cols[~m])), shape=(P - Pm, n))
+            self.single_frame = np.zeros(P - Pm, int)
+            self.single_frame[self.p[~m] - Pm] = self.f[~m]
+            self.frame_of_single = csr_matrix((np.ones(P - Pm), (self.single_frame, np.arange(P - Pm))), shape=(F, P - Pm))
 
     def camera_points(self, R, t, X):
         Rf = R[self.f]
@@ -109,22 +117,29 @@ def _solve_step(prob: _Problem, res, Jc, Jp, w, F, P, lam):
     gc = np.asarray(prob.sum_by_frame @ (JcT @ r).reshape(n, 6))
     Hpp = np.asarray(prob.sum_by_point @ (JpT @ Jp).reshape(n, 9)).reshape(P, 3, 3)
     gp = np.asarray(prob.sum_by_point @ (JpT @ r).reshape(n, 3))
-    Hcp = np.asarray(prob.sum_by_pair @ (JcT @ Jp).reshape(n, 18)).reshape(P, F, 6, 3)
+    Bcp = (JcT @ Jp).reshape(n, 18)
+    Pm = prob.Pm
+    Hcp = np.asarray(prob.sum_by_pair @ Bcp).reshape(Pm, F, 6, 3)  # several keyframes: (point, frame) blocks
+    Hcs = np.asarray(prob.sum_by_single @ Bcp).reshape(P - Pm, 6, 3)  # one keyframe: one block each
     # Marquardt damping on the diagonals (scale-free: poses and points have different units)
     for H, m in ((Hcc, 6), (Hpp, 3)):
         i = np.arange(m)
         H[:, i, i] = H[:, i, i] * (1 + lam) + 1e-9
     Hpp_inv = _inv3(Hpp)
-    Y = Hcp @ Hpp_inv[:, None]  # Hcp Hpp^-1, (P, F, 6, 3)
-    S = -(Y.transpose(1, 2, 0, 3).reshape(6 * F, 3 * P) @ Hcp.reshape(P, F * 6, 3).transpose(0, 2, 1).reshape(3 * P, 6 * F))
+    Y = Hcp @ Hpp_inv[:Pm, None]  # Hcp Hpp^-1, (Pm, F, 6, 3)
+    S = -(Y.transpose(1, 2, 0, 3).reshape(6 * F, 3 * Pm) @ Hcp.reshape(Pm, F * 6, 3).transpose(0, 2, 1).reshape(3 * Pm, 6 * F))
+    Ys = Hcs @ Hpp_inv[Pm:]  # (Ps, 6, 3)
+    own = np.asarray(prob.frame_of_single @ (Ys @ Hcs.transpose(0, 2, 1)).reshape(-1, 36)).reshape(F, 6, 6)
     for k in range(F):
-        S[6 * k:6 * k + 6, 6 * k:6 * k + 6] += Hcc[k]
-    rhs = -(gc - (Y @ gp[:, None, :, None])[..., 0].sum(0)).ravel()
+        S[6 * k:6 * k + 6, 6 * k:6 * k + 6] += Hcc[k] - own[k]
+    reduced = (Y @ gp[:Pm, None, :, None])[..., 0].sum(0) + np.asarray(prob.frame_of_single @ (Ys @ gp[Pm:, :, None])[..., 0])
+    rhs = -(gc - reduced).ravel()
     dc = np.zeros(6 * F)
     dc[6:] = np.linalg.solve(S[6:, 6:], rhs[6:])  # frame 0 is the gauge
     dc = dc.reshape(F, 6)
-    HcpT_dc = (Hcp.transpose(0, 1, 3, 2) @ dc[None, :, :, None])[..., 0].sum(1)  # (P, 3)
-    dp = (Hpp_inv @ (-gp - HcpT_dc)[:, :, None])[:, :, 0]
+    HcT_dc = np.concatenate([(Hcp.transpose(0, 1, 3, 2) @ dc[None, :, :, None])[..., 0].sum(1),
+                             (Hcs.transpose(0, 2, 1) @ dc[prob.single_frame][:, :, None])[..., 0]])  # (P, 3)
+    dp = (Hpp_inv @ (-gp - HcT_dc)[:, :, None])[:, :, 0]
     return dc, dp
 
 
@@ -156,13 +171,15 @@ def _bundle_adjust(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left,
     # only points with two observations take part (two keyframes, or one stereo pair),
     # renumbered 0..P-1: the solve is sized by them
     n_obs = np.bincount(obs_point, minlength=len(X_all)) + np.bincount(obs_point[has_right], minlength=len(X_all))
-    used = np.flatnonzero(n_obs >= 2)
+    n_frames = np.bincount(obs_point, minlength=len(X_all))  # left observations: one per keyframe
+    used = np.concatenate([np.flatnonzero((n_obs >= 2) & (n_frames >= 2)), np.flatnonzero((n_obs >= 2) & (n_frames < 2))])
+    Pm = int(np.sum((n_obs >= 2) & (n_frames >= 2)))
     new_id = np.full(len(X_all), -1)
     new_id[used] = np.arange(len(used))
     take = new_id[obs_point] >= 0
     P = len(used)
     prob = _Problem(K, baseline, obs_frame[take], new_id[obs_point[take]], uv_left[take], uv_right[take],
-                    has_right[take], F, P)
+                    has_right[take], F, P, Pm)
     R, t, X = poses_cw[:, :3, :3].copy(), poses_cw[:, :3, 3].copy(), X_all[used]
     active = np.ones(len(prob.f), bool)
     for _ in range(rounds):
