@@ -69,16 +69,17 @@ class _Problem:
         Xc[:, 0] -= self.shift
         return Rf, RX, Xc
 
-    def residuals(self, R, t, X) -> np.ndarray:
-        _, _, Xc = self.camera_points(R, t, X)
+    def _residuals(self, Xc) -> tuple[np.ndarray, np.ndarray]:
         z = np.maximum(Xc[:, 2], 1e-6)
-        return np.stack([self.fx * Xc[:, 0] / z + self.cx, self.fy * Xc[:, 1] / z + self.cy], 1) - self.uv
+        return np.stack([self.fx * Xc[:, 0] / z + self.cx, self.fy * Xc[:, 1] / z + self.cy], 1) - self.uv, z
+
+    def residuals(self, R, t, X) -> np.ndarray:
+        return self._residuals(self.camera_points(R, t, X)[2])[0]
 
     def linearise(self, R, t, X):
         """Residuals (n, 2) and their Jacobians by the pose update (n, 2, 6) and the point (n, 2, 3)."""
         Rf, RX, Xc = self.camera_points(R, t, X)
-        z = np.maximum(Xc[:, 2], 1e-6)
-        res = np.stack([self.fx * Xc[:, 0] / z + self.cx, self.fy * Xc[:, 1] / z + self.cy], 1) - self.uv
+        res, z = self._residuals(Xc)
         Jproj = np.zeros((len(z), 2, 3))
         Jproj[:, 0, 0], Jproj[:, 0, 2] = self.fx / z, -self.fx * Xc[:, 0] / z**2
         Jproj[:, 1, 1], Jproj[:, 1, 2] = self.fy / z, -self.fy * Xc[:, 1] / z**2
@@ -170,10 +171,11 @@ def _bundle_adjust(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left,
     X_all = np.asarray(points, float).copy()
     # only points with two observations take part (two keyframes, or one stereo pair),
     # renumbered 0..P-1: the solve is sized by them
-    n_obs = np.bincount(obs_point, minlength=len(X_all)) + np.bincount(obs_point[has_right], minlength=len(X_all))
     n_frames = np.bincount(obs_point, minlength=len(X_all))  # left observations: one per keyframe
-    used = np.concatenate([np.flatnonzero((n_obs >= 2) & (n_frames >= 2)), np.flatnonzero((n_obs >= 2) & (n_frames < 2))])
-    Pm = int(np.sum((n_obs >= 2) & (n_frames >= 2)))
+    n_obs = n_frames + np.bincount(obs_point[has_right], minlength=len(X_all))
+    multi = n_frames >= 2  # these come first: points 0..Pm-1 couple cameras
+    used = np.concatenate([np.flatnonzero(multi), np.flatnonzero(~multi & (n_obs >= 2))])
+    Pm = int(multi.sum())
     new_id = np.full(len(X_all), -1)
     new_id[used] = np.arange(len(used))
     take = new_id[obs_point] >= 0
