@@ -116,6 +116,12 @@ class _Result:
     trace: str = ""
 
 
+def _died(task: Task, e: Exception) -> _Result:
+    """The outcome of a task whose worker process died under it (local pool or Ray)."""
+    first = (str(e).splitlines() or [""])[0][:300]
+    return _Result(task, Outcome(FAILED, f"worker process died: {type(e).__name__}: {first}"), time.time(), 0.0)
+
+
 def _execute(stage: Stage, task: Task, ctx: StageContext) -> _Result:
     """Run one task, turning every exception into a recorded outcome (worker side)."""
     t0 = time.time()
@@ -157,7 +163,7 @@ def _run_pool(stage: Stage, todo: list[Task], ctx: StageContext, jobs: int, reco
             try:
                 res = solo.submit(_execute, stage, task, ctx).result()
             except Exception as e:  # it dies on its own too: the culprit
-                res = _Result(task, Outcome(FAILED, f"worker process died: {type(e).__name__}: {e}"), time.time(), 0.0)
+                res = _died(task, e)
         record(res)
 
 

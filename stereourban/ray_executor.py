@@ -14,11 +14,10 @@ shared filesystem; see README "Run on a cluster"). Ray is an optional extra
 from __future__ import annotations
 
 import os
-import time
 from typing import Callable
 
 from .config import ConfigError
-from .executor import FAILED, Outcome, Stage, StageContext, Task, _execute, _Result
+from .executor import Stage, StageContext, Task, _died, _execute, _Result
 
 _ENV = {"TQDM_DISABLE": "1"}  # per-item bars of workers would interleave with the driver's
 
@@ -48,11 +47,6 @@ def _options(stage: Stage, ctx: StageContext) -> dict:
     if res.memory_gb > 0:
         opts["memory"] = int(res.memory_gb * 2**30)
     return opts
-
-
-def _died(task: Task, e: Exception) -> _Result:
-    return _Result(task, Outcome(FAILED, f"worker process died: {type(e).__name__}: {str(e).splitlines()[0][:300]}"),
-                   time.time(), 0.0)
 
 
 def run_on_ray(stage: Stage, todo: list[Task], ctx: StageContext, record: Callable[[_Result], None]) -> None:
