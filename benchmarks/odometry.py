@@ -79,10 +79,8 @@ EXTRA = {"walk-11": dict(preset="walk", seed=11), "crowd-12": dict(preset="crowd
 def extra_clips(root: Path = Path("data/bench/vo")) -> list[tuple[Path, Path]]:
     """Render and rectify (through the rectify stage's own function, misalignment estimated)
     the extra clips that are missing; (clip folder, ground truth) of each."""
-    from stereourban.config import RectifyConfig
-    from stereourban.stages.rectify import plan_clips, rectify_clip
+    from benchmarks.rectify import rectify_first_clip
     from stereourban.synth.video import SynthConfig, render_video
-    from stereourban.video.probe import probe
     from stereourban.workspace import atomic_dir
 
     out = []
@@ -92,10 +90,8 @@ def extra_clips(root: Path = Path("data/bench/vo")) -> list[tuple[Path, Path]]:
             render_video(SynthConfig(seconds=12.0, **kw), root, vid, jobs=2, progress=False)
         clip = root / "clips" / f"{vid}-c000"
         if not (clip / "rectified.mp4").is_file():
-            p = probe(mp4).to_dict()
-            plan = plan_clips(vid, p["duration_s"], p["fps"], 60.0, 1.0, 10.0)[0][0]
             with atomic_dir(clip) as tmp:
-                rectify_clip(str(mp4), p, plan, RectifyConfig(), tmp, 0.063, False)
+                rectify_first_clip(str(mp4), tmp, 60.0)
         out.append((clip, root / f"{vid}.gt" / "left.tum"))
     return out
 

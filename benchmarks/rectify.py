@@ -100,18 +100,31 @@ def _decode_only(media: str, start: float, end: float) -> float:
     return time.perf_counter() - t0
 
 
-def stage_vs_decode(media: str, clip_s: float | None = None) -> dict:
-    from stereourban.config import RectifyConfig
-    from stereourban.stages.rectify import plan_clips, rectify_clip
+def first_clip(media: str, clip_s: float | None = None):
+    """The probe record and the plan of a video's first clip (``clip_s`` long, else the whole video)."""
+    from stereourban.stages.rectify import plan_clips
     from stereourban.video.probe import probe
 
     p = probe(media).to_dict()
     plans, _ = plan_clips("bench", p["duration_s"], p["fps"], clip_s or p["duration_s"], 1.0, 10.0)
-    plan = plans[0]
+    return p, plans[0]
+
+
+def rectify_first_clip(media: str, out_dir: Path, clip_s: float | None = None) -> dict:
+    """The rectify stage's own function on that clip, with the default config; its figures."""
+    from stereourban.config import RectifyConfig
+    from stereourban.stages.rectify import rectify_clip
+
+    p, plan = first_clip(media, clip_s)
+    return rectify_clip(media, p, plan, RectifyConfig(), Path(out_dir), 0.063, False)
+
+
+def stage_vs_decode(media: str, clip_s: float | None = None) -> dict:
+    p, plan = first_clip(media, clip_s)
     decode = min(_decode_only(media, plan.start_s, plan.end_s) for _ in range(2))
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
-        figs = rectify_clip(media, p, plan, RectifyConfig(), Path(d), 0.063, False)
+        figs = rectify_first_clip(media, Path(d), clip_s)
         wall = time.perf_counter() - t0
     return {"source": f"{p['width']}x{p['height']} {p['codec']} @ {p['fps']:g} fps", "clip_s": round(plan.end_s - plan.start_s, 2),
             "frames_out": figs["frames"], "decode_only_s": round(decode, 2), "rectify_s": round(wall, 2),
@@ -153,32 +166,10 @@ def loop_source(src: Path, out: Path, times: int) -> Path:
     return out
 
 
-def make_uhd_source(src: Path, out: Path, seconds: float = 12.0) -> Path:
-    """YouTube-like 3840x2160 side-by-side (1920x2160 eyes) from a 960x1080-eye sample video."""
-    import av
-
-    from stereourban.video import spherical
-    from stereourban.video.io import H264Writer
-    from stereourban.workspace import atomic_path
-
-    if out.is_file():
-        return out
-    with av.open(str(src)) as c, atomic_path(out) as tmp:
-        s = c.streams.video[0]
-        fps = float(s.average_rate)
-        with H264Writer(tmp, 3840, 2160, fps, crf=18, preset="ultrafast", gop=int(2 * fps)) as w:
-            for f in c.decode(s):
-                if f.time >= seconds:
-                    break
-                w.write(cv2.resize(f.to_ndarray(format="rgb24"), (3840, 2160), interpolation=cv2.INTER_LINEAR))
-        spherical.inject(tmp, "sbs", (0.0, 0.0, 0.25, 0.25))
-    return out
-
-
-def make_av1_source(src: Path, out: Path, seconds: float = 12.0, kbps: int = 12000) -> Path:
-    """A source like the 4K VR180 stream yt-dlp fetches from YouTube by default: AV1 (SVT-AV1,
-    random access, ~12 Mb/s, keyframes every 5 s), 3840x1920 side by side (1920 px eyes),
-    decoded by libdav1d. ``src``'s 960 px eyes upscaled 2x."""
+def _upscaled_source(src: Path, out: Path, size: tuple[int, int], seconds: float, codec: str, options: dict,
+                     bit_rate: int = 0) -> Path:
+    """``src``'s first ``seconds`` resized to ``size`` (w, h), encoded with ``codec``, tagged as
+    side-by-side VR180 (cached: made once)."""
     import av
 
     from stereourban.video import spherical
@@ -190,15 +181,16 @@ def make_av1_source(src: Path, out: Path, seconds: float = 12.0, kbps: int = 120
         s = c.streams.video[0]
         fps = Fraction(s.average_rate).limit_denominator(1001)
         with av.open(str(tmp), "w", format="mp4") as o:
-            st = o.add_stream("libsvtav1", rate=fps)
-            st.width, st.height, st.pix_fmt = 3840, 1920, "yuv420p"
-            st.bit_rate = kbps * 1000
-            st.options = {"preset": "9", "svtav1-params": f"keyint={int(5 * fps)}"}
+            st = o.add_stream(codec, rate=fps)
+            st.width, st.height, st.pix_fmt = size[0], size[1], "yuv420p"
+            if bit_rate:
+                st.bit_rate = bit_rate
+            st.options = {k: (v(fps) if callable(v) else str(v)) for k, v in options.items()}
             for i, f in enumerate(c.decode(s)):
                 if f.time >= seconds:
                     break
-                yuv = cv2.resize(f.to_ndarray(format="yuv420p"), (3840, 2880), interpolation=cv2.INTER_LINEAR)
-                frame = av.VideoFrame.from_ndarray(yuv, format="yuv420p")
+                frame = av.VideoFrame.from_ndarray(
+                    cv2.resize(f.to_ndarray(format="rgb24"), size, interpolation=cv2.INTER_LINEAR), format="rgb24")
                 frame.pts, frame.time_base = i, 1 / fps
                 for pkt in st.encode(frame):
                     o.mux(pkt)
@@ -208,16 +200,26 @@ def make_av1_source(src: Path, out: Path, seconds: float = 12.0, kbps: int = 120
     return out
 
 
+def make_uhd_source(src: Path, out: Path, seconds: float = 12.0) -> Path:
+    """YouTube-like 3840x2160 side-by-side (1920x2160 eyes) from a 960x1080-eye sample video:
+    H.264 (x264 ultrafast, CRF 18, a keyframe every 2 s)."""
+    return _upscaled_source(src, out, (3840, 2160), seconds, "libx264",
+                            {"crf": 18, "preset": "ultrafast", "g": lambda fps: str(int(2 * fps))})
+
+
+def make_av1_source(src: Path, out: Path, seconds: float = 12.0, kbps: int = 12000) -> Path:
+    """A source like the 4K VR180 stream yt-dlp fetches from YouTube by default: AV1 (SVT-AV1,
+    random access, ~12 Mb/s, keyframes every 5 s), 3840x1920 side by side (1920 px eyes),
+    decoded by libdav1d. ``src``'s 960 px eyes upscaled 2x."""
+    return _upscaled_source(src, out, (3840, 1920), seconds, "libsvtav1",
+                            {"preset": 9, "svtav1-params": lambda fps: f"keyint={int(5 * fps)}"}, kbps * 1000)
+
+
 _RSS = """
 import json, resource, sys, tempfile
-from pathlib import Path
-from stereourban.config import RectifyConfig
-from stereourban.stages.rectify import plan_clips, rectify_clip
-from stereourban.video.probe import probe
-p = probe(sys.argv[1]).to_dict()
-plans, _ = plan_clips("m", p["duration_s"], p["fps"], float(sys.argv[2]), 1.0, 10.0)
+from benchmarks.rectify import rectify_first_clip
 with tempfile.TemporaryDirectory() as d:
-    rectify_clip(sys.argv[1], p, plans[0], RectifyConfig(), Path(d), 0.063, False)
+    rectify_first_clip(sys.argv[1], d, float(sys.argv[2]))
 print(json.dumps(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
 """
 
