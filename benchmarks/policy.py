@@ -5,10 +5,14 @@ the full model; CityWalker 0.06 s, 1.68 GB) are reported beside them, not as a c
 
 from __future__ import annotations
 
-import resource
+import json
+import subprocess
+import sys
 import time
 
 import torch
+
+from benchmarks import peak_rss_mb
 
 PAPER = {"stereo4dwalker_a100_s_per_sample": 0.2, "stereo4dwalker_a100_vram_gb": 2.89,
          "citywalker_a100_s_per_sample": 0.06, "citywalker_a100_vram_gb": 1.68}
@@ -55,9 +59,16 @@ def bench_variant(preset: str, batch: int = 16, steps: int = 6) -> dict:
     return {"preset": preset, "parameters": sum(p.numel() for p in model.parameters()),
             "image_size": cfg.image_size, "batch": batch, "train_samples_per_s": round(train_sps, 1),
             "inference_ms_per_sample": round(latency * 1000, 2),
-            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
+            "peak_rss_mb": round(peak_rss_mb(), 1)}
+
+
+def _in_own_process(preset: str) -> dict:
+    """One variant in a fresh process, so that its peak memory is its own."""
+    code = f"import json; from benchmarks.policy import bench_variant; print(json.dumps(bench_variant({preset!r})))"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return json.loads(r.stdout.strip().splitlines()[-1])
 
 
 def bench() -> dict:
-    return {"device": "cpu (2 cores)", "variants": [bench_variant("stereo4dwalker"), bench_variant("citywalker")],
+    return {"device": "cpu (2 cores)", "variants": [_in_own_process("stereo4dwalker"), _in_own_process("citywalker")],
             "paper": PAPER, "note": "CPU, small CNN backbone at 160x120 vs A100 with DINOv2: not comparable"}

@@ -215,15 +215,13 @@ def make_av1_source(src: Path, out: Path, seconds: float = 12.0, kbps: int = 120
                             {"preset": 9, "svtav1-params": lambda fps: f"keyint={int(5 * fps)}"}, kbps * 1000)
 
 
-# Peak RSS from /proc/self/status VmHWM: getrusage's ru_maxrss carries the parent's peak over
-# fork and exec on Linux, so a child started by a big benchmark process reported the parent's.
 _RSS = """
-import json, re, sys, tempfile
+import json, sys, tempfile
+from benchmarks import peak_rss_mb
 from benchmarks.rectify import rectify_first_clip
 with tempfile.TemporaryDirectory() as d:
     rectify_first_clip(sys.argv[1], d, float(sys.argv[2]))
-hwm = re.search(r"VmHWM:\\s+(\\d+) kB", open("/proc/self/status").read())
-print(json.dumps(int(hwm.group(1)) / 1024))
+print(json.dumps(peak_rss_mb()))
 """
 
 
