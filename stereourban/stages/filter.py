@@ -207,18 +207,14 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     windows = plan_windows(fr["timestamp_s"][0], fr["timestamp_s"][-1] + 1.0 / rate, cfg.window_s)
     recs = score_clip(clip, cfg, task.args.get("title", ""), task.args.get("caption", ""), windows)
     spans, short = merge_spans(recs, cfg.min_span_s)
-    if "qwen2vl" in cfg.scorers:
-        from ..filters import qwen2vl
-
-        scorer_process = {"pid": os.getpid(), "model_loads": qwen2vl.LOADS}
-    else:
-        scorer_process = None
     kept_s = sum(b - a for a, b in spans)
     speeds = [r["scores"]["motion"].get("speed_mps") for r in recs if "motion" in r["scores"]]
     figures = {"windows": len(recs), "windows_kept": sum(r["keep"] for r in recs), "kept_s": round(kept_s, 3),
                "spans": spans, "scorers": list(cfg.scorers)}
-    if scorer_process:
-        figures["scorer_process"] = scorer_process
+    if _uses_model(ctx.config):  # which process scored, and how many models it has loaded
+        from ..filters import qwen2vl
+
+        figures["scorer_process"] = {"pid": os.getpid(), "model_loads": qwen2vl.LOADS}
     if any(v is not None for v in speeds):
         figures["speed_mps"] = round(float(np.median([v for v in speeds if v is not None])), 3)
     decision = {"clip_id": task.item, "windows": recs, "spans": spans, "short_spans_dropped": short,
