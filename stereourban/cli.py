@@ -34,6 +34,11 @@ def _fail(msg: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+def _check_executor(kind: str, what: str) -> None:
+    if kind not in ("local", "ray"):
+        raise ConfigError(f"{what} {kind!r} is not one of: local, ray")
+
+
 def _prepare(manifest: Path, workspace: Path, config: Optional[Path], executor: Optional[str],
              quiet: bool, preview: bool = False, stages: list = (), address: Optional[str] = None
              ) -> tuple[list[Source], Workspace, PipelineConfig]:
@@ -44,8 +49,7 @@ def _prepare(manifest: Path, workspace: Path, config: Optional[Path], executor: 
             cfg.executor.kind = executor
         if address is not None:
             cfg.executor.ray.address = address
-        if cfg.executor.kind not in ("local", "ray"):
-            raise ConfigError(f"executor {cfg.executor.kind!r} is not one of: local, ray")
+        _check_executor(cfg.executor.kind, "executor")
         if cfg.executor.kind == "ray":
             from .ray_executor import _ray
 
@@ -203,8 +207,7 @@ def evaluate_cmd(checkpoint: Optional[Path] = typer.Option(None, "--checkpoint",
         k, v = c.split("=", 1)
         others[k] = v
     try:
-        if executor not in ("local", "ray"):
-            raise ValueError(f"--executor {executor!r} is not one of: local, ray")
+        _check_executor(executor, "--executor")
         res = evaluate(checkpoint, shards, split, [b for b in baselines.split(",") if b], others, predictions, device,
                        executor=executor, actors=actors, address=address or "")
     except (FileNotFoundError, ValueError, ConfigError) as e:
