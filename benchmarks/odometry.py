@@ -80,6 +80,7 @@ def extra_clips(root: Path = Path("data/bench/vo")) -> list[tuple[Path, Path]]:
     """Render and rectify (through the rectify stage's own function, misalignment estimated)
     the extra clips that are missing; (clip folder, ground truth) of each."""
     from benchmarks.rectify import rectify_first_clip
+    from stereourban.clips import RectifiedClip
     from stereourban.synth.video import SynthConfig, render_video
     from stereourban.workspace import atomic_dir
 
@@ -89,7 +90,7 @@ def extra_clips(root: Path = Path("data/bench/vo")) -> list[tuple[Path, Path]]:
         if not mp4.is_file():
             render_video(SynthConfig(seconds=12.0, **kw), root, vid, jobs=2, progress=False)
         clip = root / "clips" / f"{vid}-c000"
-        if not (clip / "rectified.mp4").is_file():
+        if not RectifiedClip(clip).exists():
             with atomic_dir(clip) as tmp:
                 rectify_first_clip(str(mp4), tmp, 60.0)
         out.append((clip, root / f"{vid}.gt" / "left.tum"))
@@ -97,8 +98,10 @@ def extra_clips(root: Path = Path("data/bench/vo")) -> list[tuple[Path, Path]]:
 
 
 def bench(ws_root: Path = Path("data/sample"), gt_dir: Path = Path("data/sample-source"), extra: bool = True) -> dict:
+    from stereourban.clips import RectifiedClip
+
     clips = [(ws_root / "clips" / f"{v}-c000", gt_dir / f"{v}.gt" / "left.tum") for v in ("walk-01", "crowd-01")]
-    clips = [(c, g) for c, g in clips if (c / "rectified.mp4").is_file() and g.is_file()]
+    clips = [(c, g) for c, g in clips if RectifiedClip(c).exists() and g.is_file()]
     if extra:
         clips += extra_clips()
     rows = []

@@ -119,17 +119,22 @@ def rectify_first_clip(media: str, out_dir: Path, clip_s: float | None = None) -
     return rectify_clip(media, p, plan, RectifyConfig(), Path(out_dir), 0.063, False)
 
 
-def stage_vs_decode(media: str, clip_s: float | None = None) -> dict:
+def stage_vs_decode(media: str, clip_s: float | None = None, reps: int = 3) -> dict:
+    """The stage's wall time over a decode-only pass, each run ``reps`` times interleaved (this
+    machine's speed drifts by 10-20 % between runs); the ratio is of the two minima."""
     p, plan = first_clip(media, clip_s)
-    decode = min(_decode_only(media, plan.start_s, plan.end_s) for _ in range(2))
-    with tempfile.TemporaryDirectory() as d:
-        t0 = time.perf_counter()
-        figs = rectify_first_clip(media, Path(d), clip_s)
-        wall = time.perf_counter() - t0
+    decodes, walls = [], []
+    for _ in range(reps):
+        decodes.append(_decode_only(media, plan.start_s, plan.end_s))
+        with tempfile.TemporaryDirectory() as d:
+            t0 = time.perf_counter()
+            figs = rectify_first_clip(media, Path(d), clip_s)
+            walls.append(time.perf_counter() - t0)
     return {"source": f"{p['width']}x{p['height']} {p['codec']} @ {p['fps']:g} fps", "clip_s": round(plan.end_s - plan.start_s, 2),
-            "frames_out": figs["frames"], "decode_only_s": round(decode, 2), "rectify_s": round(wall, 2),
-            "ratio": round(wall / decode, 2), "estimate_s": figs["estimate_seconds"],
-            "misalignment_deg": figs["misalignment"]["euler_xyz_deg"]}
+            "frames_out": figs["frames"], "decode_only_s": round(min(decodes), 2), "rectify_s": round(min(walls), 2),
+            "ratio": round(min(walls) / min(decodes), 2),
+            "runs": {"decode_only_s": [round(x, 2) for x in decodes], "rectify_s": [round(x, 2) for x in walls]},
+            "estimate_s": figs["estimate_seconds"], "misalignment_deg": figs["misalignment"]["euler_xyz_deg"]}
 
 
 def loop_source(src: Path, out: Path, times: int) -> Path:

@@ -2,11 +2,14 @@
 
 ``W/clips/<clip_id>/``:
 
-- ``rectified.mp4``: H.264 (yuv420p, CRF ``rectify.crf``, default 12: near-lossless luma),
-  each frame the left and right rectified views side by side (2W x H); frame i of the file
-  is the i-th sampled frame, whatever its nominal rate says.
+- the pairs, one video, each frame the left and right rectified views side by side (2W x H,
+  yuv420p); frame i of the file is the i-th sampled frame, whatever its nominal rate says.
+  By ``rectify.codec``:
+  - ``ffvhuff`` (default): ``rectified.avi``, FFmpeg's lossless Huffyuv. Encodes 2-3x faster
+    than x264 ultrafast and decodes as fast; about 300 kB a 640x480 pair (~2.6x CRF 12 H.264).
+  - ``h264``: ``rectified.mp4``, x264 at CRF ``rectify.crf`` (default 12: near-lossless luma).
 - ``frames.json``: ``frame_index`` (source video frame numbers) and ``timestamp_s``
-  (= frame_index / source fps: the source clock), one entry per frame of rectified.mp4.
+  (= frame_index / source fps: the source clock), one entry per frame of the video.
 - ``calib.json``: intrinsics ``K`` (fx, fy, cx, cy; OpenCV pixel centres), size, ``baseline_m``,
   the right lens's estimated rotation (``misalignment``), the residual vertical disparity,
   the source layout and field of view, the clip's span on the source clock.
@@ -22,13 +25,20 @@ from typing import Iterator
 import numpy as np
 
 
+VIDEO_NAMES = {"ffvhuff": "rectified.avi", "h264": "rectified.mp4"}  # rectify.codec -> file
+
+
 @dataclass
 class RectifiedClip:
     root: Path
 
     @property
     def video(self) -> Path:
-        return self.root / "rectified.mp4"
+        """The clip's video, whichever codec wrote it (the default's name if none exists yet)."""
+        for name in VIDEO_NAMES.values():
+            if (self.root / name).is_file():
+                return self.root / name
+        return self.root / VIDEO_NAMES["ffvhuff"]
 
     @property
     def calib(self) -> dict:
@@ -39,7 +49,7 @@ class RectifiedClip:
         return json.loads((self.root / "frames.json").read_text())
 
     def exists(self) -> bool:
-        return all((self.root / n).is_file() for n in ("rectified.mp4", "calib.json", "frames.json"))
+        return self.video.is_file() and all((self.root / n).is_file() for n in ("calib.json", "frames.json"))
 
     def pairs(self, gray: bool = False) -> Iterator[tuple[int, float, np.ndarray, np.ndarray]]:
         """Yield (source frame index, timestamp_s, left, right), decoding once, in order."""

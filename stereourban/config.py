@@ -94,8 +94,9 @@ class RectifyConfig:
     width: int = 640
     height: int = 480
     hfov_deg: float = 90.0  # horizontal field of view of the pinhole views; square pixels, centred
-    crf: int = 12  # H.264 quality of rectified.mp4 (lower = better; 12 is near-lossless luma: PSNR ~50 dB)
-    preset: str = "ultrafast"  # x264 preset: encoding must not slow the stage below the decode floor
+    codec: str = "ffvhuff"  # rectified pairs: ffvhuff (lossless, fastest, rectified.avi) or h264 (rectified.mp4)
+    crf: int = 12  # h264 only: x264 quality (lower = better; 12 is near-lossless luma: PSNR ~50 dB)
+    preset: str = "ultrafast"  # h264 only: x264 preset (encoding must not slow the stage below the decode floor)
     estimate_misalignment: bool = True  # fit the right lens's rotation per clip (else assume none)
     estimate_frames: int = 8  # at most this many keyframes feed the fit (2 already give ~0.005 deg)
     estimate_points: int = 600  # features matched per estimation frame

@@ -14,7 +14,7 @@ from stereourban.ledger import Ledger
 from stereourban.manifest import Source
 from stereourban.odometry.evaluate import evaluate_tum
 from stereourban.stages import download, filter as filter_stage, odometry, probe, rectify
-from stereourban.video.io import H264Writer
+from stereourban.stages.rectify import clip_writer
 from stereourban.workspace import Workspace
 
 
@@ -85,11 +85,13 @@ def _damage(clip: RectifiedClip, first: int, last: int, how: str) -> None:
     frames = [f.to_ndarray(format="rgb24") for f in av.open(str(clip.video)).decode(video=0)]
     for i in range(first, last + 1):
         frames[i] = np.zeros_like(frames[i]) if how == "black" else frames[first - 1]
-    tmp = clip.video.with_name("damaged.mp4")
-    with H264Writer(tmp, frames[0].shape[1], frames[0].shape[0], 10, crf=12, preset="ultrafast") as w:
+    tmp = clip.root / "damaged"
+    tmp.mkdir()
+    with clip_writer(tmp, RectifyConfig(), frames[0].shape[1], frames[0].shape[0]) as w:  # the stage's encoder
         for f in frames:
             w.write(f)
-    shutil.move(tmp, clip.video)
+    shutil.move(RectifiedClip(tmp).video, clip.video)
+    tmp.rmdir()
 
 
 @pytest.mark.parametrize("how", ["black", "frozen"])

@@ -212,3 +212,47 @@ def test_a_gap_in_the_source_keeps_the_source_clock(tmp_path, render):
     fr = json.loads((tmp_path / "out" / "frames.json").read_text())
     assert fr["frame_index"] == [*range(0, 10), *range(20, 30)]
     assert fr["timestamp_s"][10] == 2.0
+
+
+def test_the_default_codec_is_lossless_and_h264_is_near_it(misaligned, tmp_path):
+    """ffvhuff stores exactly what the remap made (rectified.avi); h264 (rectified.mp4) is within
+    x264's CRF 12 of it. Both read back through the same reader."""
+    from stereourban.geometry.rectify import build_map
+    from stereourban.video.probe import eye_rects
+
+    mp4, ctx, _ = misaligned
+    lossless = RectifiedClip(ctx.workspace.clip_dir("v-c000"))
+    assert lossless.video.name == "rectified.avi"
+    cal = lossless.calib
+    p = probe_file(mp4).to_dict()
+    plans, _ = plan_clips("v", p["duration_s"], p["fps"], 60, 0.5, 10)
+    rectify_clip(str(mp4), p, plans[0], RectifyConfig(codec="h264"), tmp_path, 0.063, False)
+    h264 = RectifiedClip(tmp_path)
+    assert h264.video.name == "rectified.mp4" and h264.exists()
+    # what the remap makes of source frame 0, with the clip's own rotation
+    eye = Equirect(p["eye_width"], p["eye_height"], p["eye_hfov_deg"], p["eye_vfov_deg"])
+    pin = Pinhole(cal["width"], cal["height"], *cal["K"])
+    (lx, ly, _, _), (rx, ry, _, _) = eye_rects(p["layout"], p["width"], p["height"])
+    R = np.array(cal["R_right_in_left"])
+
+    def luma(path):  # frame 0's Y plane as stored (no range conversion)
+        with av.open(str(path)) as c:
+            f = next(c.decode(video=0))
+        return np.frombuffer(f.planes[0], np.uint8).reshape(f.height, f.planes[0].line_size)[:, :f.width]
+
+    y = luma(mp4)
+    want = [build_map(eye, pin, np.eye(3), (lx, ly)).apply(y), build_map(eye, pin, R.T, (rx, ry)).apply(y)]
+    got, near = luma(lossless.video), luma(h264.video)
+    assert np.array_equal(got, np.hstack(want))
+    for h, ref in ((near[:, :640], want[0]), (near[:, 640:], want[1])):
+        mse = np.mean((h.astype(float) - ref) ** 2)
+        assert 10 * np.log10(255 ** 2 / mse) > 40  # CRF 12: near-lossless luma
+    assert len(list(h264.pairs())) == len(list(lossless.pairs())) == 30
+
+
+def test_an_unknown_codec_is_a_config_error(tmp_path):
+    from stereourban.config import ConfigError
+
+    ctx = ctx_for(tmp_path, codec="prores")
+    with pytest.raises(ConfigError, match="rectify.codec: unknown codec 'prores' .choose from ffvhuff, h264"):
+        rectify.STAGE.check(ctx.config)

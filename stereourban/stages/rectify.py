@@ -2,12 +2,13 @@
 
 Per clip (default 60 s, within the manifest's start_s/end_s):
 
-1. Misalignment: decode the clip's keyframes only (cheap: no full decode), match the eyes
-   by sub-pixel Lucas-Kanade, fit the right lens's rotation to the epipolar geometry
-   (``geometry/rectify.py``). More frames are seek-decoded if the clip has few keyframes.
+1. Misalignment: decode a few of the clip's keyframes, each alone (cheap: no full decode),
+   match the eyes by sub-pixel Lucas-Kanade, fit the right lens's rotation to the epipolar
+   geometry (``geometry/rectify.py``). More frames are seek-decoded if the clip has few keyframes.
 2. Maps: one remap table per eye and plane, straight from the source eye to the pinhole view.
 3. One sequential decode of the clip; the frames nearest the sample times (default 10 Hz)
-   are remapped from their YUV planes and encoded as they come (memory stays flat).
+   are handed to a second thread that remaps them from their YUV planes and encodes them
+   (bounded queue: memory stays flat; the decoder never waits for them).
    Frame numbers come from presentation timestamps, so a dropped frame never shifts time.
 4. Residual vertical disparity of matched features on rectified pairs; above the threshold
    the clip fails with the figures.
@@ -20,12 +21,15 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from ..clips import RectifiedClip
+from ..clips import VIDEO_NAMES, RectifiedClip
+from ..config import ConfigError, PipelineConfig
 from ..executor import Filtered, ItemFailed, Outcome, Stage, StageContext, Task
 from ..geometry.camera import Equirect, Pinhole
 from ..geometry.rectify import (build_map, equirect_rays_at, estimate_misalignment, match_eyes,
@@ -100,35 +104,39 @@ def _gray_eyes(frame, rects) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _estimation_frames(path: str, start_s: float, end_s: float, want: int, minimum: int):
-    """Keyframes inside the clip (decoding nothing else), topped up by seeks if too few."""
+    """Up to ``want`` keyframes spread over the clip, each decoded alone (a demux pass finds them,
+    so no other frame is decoded), topped up by seek-decoded frames when there are too few.
+    A generator: the caller matches one frame while the next decodes."""
     import av
 
-    frames = []
     with av.open(path) as c:
         s = c.streams.video[0]
-        s.codec_context.skip_frame = "NONKEY"
         c.seek(int(start_s / s.time_base), stream=s, backward=True)
-        for f in c.decode(s):
-            if f.time is None or f.time < start_s - 1e-6:
+        keys = []
+        for pkt in c.demux(s):
+            if pkt.pts is None:
                 continue
-            if f.time >= end_s:
+            t = float(pkt.pts * s.time_base)
+            if t >= end_s:
                 break
-            frames.append(f)
-    if len(frames) > want:
-        frames = [frames[int(i)] for i in np.linspace(0, len(frames) - 1, want)]
-    if len(frames) < minimum:
-        have = {round(f.time, 3) for f in frames}
-        with av.open(path) as c:
-            s = c.streams.video[0]
-            for t in np.linspace(start_s, end_s, minimum + 2)[1:-1]:
-                c.seek(int(t / s.time_base), stream=s, backward=True)
-                for f in c.decode(s):
-                    if f.time is not None and f.time >= t - 1e-6:
-                        if round(f.time, 3) not in have:
-                            frames.append(f)
-                            have.add(round(f.time, 3))
-                        break
-    return frames
+            if pkt.is_keyframe and t >= start_s - 1e-6:
+                keys.append(t)
+    if len(keys) > want:
+        keys = [keys[int(i)] for i in np.linspace(0, len(keys) - 1, want)]
+    times = list(keys)
+    if len(times) < minimum:
+        times += [t for t in np.linspace(start_s, end_s, minimum + 2)[1:-1] if min((abs(t - k) for k in keys), default=1) > 0.05]
+    have = set()
+    with av.open(path) as c:
+        s = c.streams.video[0]
+        for t in sorted(times):
+            c.seek(int(t / s.time_base), stream=s, backward=True)
+            for f in c.decode(s):
+                if f.time is not None and f.time >= t - 1e-3:
+                    if round(f.time, 3) not in have:
+                        have.add(round(f.time, 3))
+                        yield f
+                    break
 
 
 def _preview(clip_dir, left: np.ndarray, right: np.ndarray) -> None:
@@ -141,11 +149,58 @@ def _preview(clip_dir, left: np.ndarray, right: np.ndarray) -> None:
     cv2.imwrite(str(clip_dir / "anaglyph.png"), cv2.cvtColor(anaglyph, cv2.COLOR_RGB2BGR))
 
 
+def clip_writer(out_dir, cfg, width: int, height: int):
+    """The encoder of ``rectify.codec`` (one thread: the decoder keeps the cores busy)."""
+    from ..video.io import H264Writer, VideoWriter
+
+    name = Path(out_dir) / VIDEO_NAMES[cfg.codec]
+    if cfg.codec == "h264":
+        return H264Writer(name, width, height, cfg.rate_hz, crf=cfg.crf, preset=cfg.preset, threads=1)
+    # plane prediction: the smallest files of ffvhuff's modes here and the fastest decode
+    return VideoWriter(name, width, height, cfg.rate_hz, "ffvhuff", {"pred": "plane", "threads": "1"}, "avi")
+
+
+def _check(cfg: PipelineConfig) -> None:
+    if cfg.rectify.codec not in VIDEO_NAMES:
+        raise ConfigError(f"rectify.codec: unknown codec {cfg.rectify.codec!r} (choose from {', '.join(VIDEO_NAMES)})")
+
+
+def _estimate(media: str, plan: ClipPlan, cfg, eye: Equirect, rects) -> tuple[np.ndarray, dict]:
+    """The right lens's rotation and its figures, matched on eyes of at most ESTIMATE_PX (sub-pixel
+    LK there is still far finer than the 0.05 degrees we need; big eyes would cost seconds a frame)."""
+    if not cfg.estimate_misalignment:
+        return np.eye(3), {"euler_xyz_deg": [0.0, 0.0, 0.0], "estimated": False}
+    scale = min(1.0, ESTIMATE_PX / max(eye.width, eye.height))
+    small = Equirect(int(round(eye.width * scale)), int(round(eye.height * scale)), eye.hfov_deg, eye.vfov_deg)
+
+    def rays(f) -> tuple[np.ndarray, np.ndarray]:
+        gl, gr = _gray_eyes(f, rects)
+        if scale < 1.0:
+            gl, gr = (cv2.resize(g, (small.width, small.height), interpolation=cv2.INTER_AREA) for g in (gl, gr))
+        pl, pr = match_eyes(gl, gr, max_points=cfg.estimate_points)
+        return equirect_rays_at(small, pl), equirect_rays_at(small, pr)
+
+    # frames match on two threads (OpenCV releases the GIL) while the next one decodes
+    with ThreadPoolExecutor(2) as pool:
+        found = [pool.submit(rays, f) for f in _estimation_frames(
+            media, plan.start_s, plan.end_s, cfg.estimate_frames, cfg.min_estimate_frames)]
+        found = [x.result() for x in found]
+    if not found:
+        raise ItemFailed(f"no frame decodes in {plan.start_s:.2f}-{plan.end_s:.2f} s")
+    dl, dr = (np.concatenate(x) for x in zip(*found))
+    try:
+        mis = estimate_misalignment(dl, dr, 0.3 / small.px_per_rad_x)
+    except ValueError as e:
+        raise ItemFailed(f"cannot estimate the lens misalignment: {e}") from None
+    return mis.R, {"euler_xyz_deg": [round(float(v), 4) for v in mis.euler_xyz_deg], "matches": mis.matches,
+                   "inliers": mis.inliers, "frames": len(found), "epipolar_residual_deg": round(mis.residual_deg_median, 5)}
+
+
 def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline_m: float, preview: bool) -> dict:
     """Rectify one clip into ``out_dir`` (a fresh folder). Returns the clip's figures."""
     import av
 
-    from ..video.io import BackgroundWriter, H264Writer
+    from ..video.io import Background
 
     eye = Equirect(probe["eye_width"], probe["eye_height"], probe["eye_hfov_deg"], probe["eye_vfov_deg"])
     pin = Pinhole.from_hfov(cfg.width, cfg.height, cfg.hfov_deg)
@@ -154,57 +209,55 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
         raise ItemFailed(f"a {cfg.hfov_deg:g} deg view ({2 * need_h:.0f}x{2 * need_v:.0f} deg with corners) does not "
                          f"fit in the eye's {eye.hfov_deg:g}x{eye.vfov_deg:g} deg field of view")
     rects = eye_rects(probe["layout"], probe["width"], probe["height"])
+    (lx, ly, _, _), (rx, ry, _, _) = rects
     t0 = time.perf_counter()
 
-    # 1. the right lens's rotation, matched on eyes of at most ESTIMATE_PX (sub-pixel LK there is
-    #    still far finer than the 0.05 degrees we need, and big eyes would cost seconds per frame)
-    if cfg.estimate_misalignment:
-        scale = min(1.0, ESTIMATE_PX / max(eye.width, eye.height))
-        small = Equirect(int(round(eye.width * scale)), int(round(eye.height * scale)), eye.hfov_deg, eye.vfov_deg)
-        dl, dr = [], []
-        est = _estimation_frames(media, plan.start_s, plan.end_s, cfg.estimate_frames, cfg.min_estimate_frames)
-        for f in est:
-            gl, gr = _gray_eyes(f, rects)
-            if scale < 1.0:
-                gl, gr = (cv2.resize(g, (small.width, small.height), interpolation=cv2.INTER_AREA) for g in (gl, gr))
-            pl, pr = match_eyes(gl, gr, max_points=cfg.estimate_points)
-            dl.append(equirect_rays_at(small, pl))
-            dr.append(equirect_rays_at(small, pr))
-        try:
-            mis = estimate_misalignment(np.concatenate(dl), np.concatenate(dr), 0.3 / small.px_per_rad_x)
-        except ValueError as e:
-            raise ItemFailed(f"cannot estimate the lens misalignment: {e}") from None
-        R = mis.R
-        mis_fig = {"euler_xyz_deg": [round(float(v), 4) for v in mis.euler_xyz_deg], "matches": mis.matches,
-                   "inliers": mis.inliers, "frames": len(est), "epipolar_residual_deg": round(mis.residual_deg_median, 5)}
-    else:
-        R = np.eye(3)
-        mis_fig = {"euler_xyz_deg": [0.0, 0.0, 0.0], "estimated": False}
+    # 1. the misalignment
+    R, mis_fig = _estimate(media, plan, cfg, eye, rects)
     t_est = time.perf_counter() - t0
 
     # 2. maps: luma at full size, chroma at half size, each straight from the source eye
-    (lx, ly, _, _), (rx, ry, _, _) = rects
     maps = {
         "left": [build_map(eye, pin, np.eye(3), (lx, ly)), build_map(eye, pin, np.eye(3), (lx, ly), 2)],
         "right": [build_map(eye, pin, R.T, (rx, ry)), build_map(eye, pin, R.T, (rx, ry), 2)],
     }
 
-    # 3. one sequential pass
+    # 3. one sequential pass: this thread decodes; a second one remaps, checks and encodes each
+    #    sampled frame, so the decoder never waits for them (both release the GIL)
     W, H = pin.width, pin.height
     wanted = set(plan.frame_index)
     fps = probe["fps"]
     written_idx, residual_dy = [], []
     check_every = max(1, len(plan.frame_index) // cfg.residual_frames)
     out = np.empty((H * 3 // 2, 2 * W), np.uint8)  # yuv420p layout PyAV expects: Y, then U, then V rows
-    first_pair = None
-    # the decoder keeps both cores busy: single-threaded remaps and x264 (on its own thread)
-    # cost a third less CPU than their multi-threaded modes, which here only contend
+    uq = out[H:H + H // 4].reshape(H // 2, W)  # chroma planes (H/2 x W) stored row-pairs-flattened
+    vq = out[H + H // 4:].reshape(H // 2, W)
+    first_pair = []
+    last_wanted = max(wanted)
+
+    def pair(item) -> None:
+        frame, idx = item
+        f = _yuv(frame)
+        y, u, v = _plane(f, 0), _plane(f, 1), _plane(f, 2)
+        for k, side in enumerate(("left", "right")):
+            my, mc = maps[side]
+            out[:H, k * W:(k + 1) * W] = my.apply(y)
+            uq[:, k * W // 2:(k + 1) * W // 2] = mc.apply(u)
+            vq[:, k * W // 2:(k + 1) * W // 2] = mc.apply(v)
+        encoder.write_yuv420p(out)
+        written_idx.append(idx)
+        if (len(written_idx) - 1) % check_every == 0:
+            residual_dy.append(vertical_residual(out[:H, :W].copy(), out[:H, W:].copy()))
+        if preview and not first_pair and len(written_idx) > len(plan.frame_index) // 3:
+            first_pair.append(out.copy())
+
+    # the decoder keeps both cores busy: single-threaded remaps and x264 cost a third less CPU
+    # than their multi-threaded modes, which here only contend
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
-    last_wanted = max(wanted)
-    encoder = H264Writer(out_dir / "rectified.mp4", 2 * W, H, cfg.rate_hz, crf=cfg.crf, preset=cfg.preset, threads=1)
+    decoded = -1  # the last frame number decoded, for the error message
     try:
-        with BackgroundWriter(encoder) as writer, av.open(media) as c:
+        with clip_writer(out_dir, cfg, 2 * W, H) as encoder, Background(pair) as worker, av.open(media) as c:
             s = c.streams.video[0]
             s.thread_type = "AUTO"
             c.seek(int(plan.start_s / s.time_base), stream=s, backward=True)
@@ -215,34 +268,19 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
                 except StopIteration:
                     break
                 except av.error.FFmpegError as e:
-                    at = f"{(written_idx[-1] + 1) / fps:.2f}" if written_idx else f"{plan.start_s:.2f}"
+                    at = f"{(decoded + 1) / fps:.2f}" if decoded >= 0 else f"{plan.start_s:.2f}"
                     raise ItemFailed(f"decode error after {at} s: {e}") from None
                 if frame.time is None:
                     continue
                 idx = int(round(frame.time * fps))
                 if frame.time >= plan.end_s - 0.5 / fps and idx > last_wanted:
                     break
-                if idx not in wanted:
-                    continue
-                f = _yuv(frame)
-                y, u, v = _plane(f, 0), _plane(f, 1), _plane(f, 2)
-                for k, side in enumerate(("left", "right")):
-                    my, mc = maps[side]
-                    out[:H, k * W:(k + 1) * W] = my.apply(y)
-                    cu, cv_ = mc.apply(u), mc.apply(v)
-                    # chroma planes (H/2 x W) are stored row-pairs-flattened below the luma rows
-                    uq = out[H:H + H // 4].reshape(H // 2, W)
-                    vq = out[H + H // 4:].reshape(H // 2, W)
-                    uq[:, k * W // 2:(k + 1) * W // 2] = cu
-                    vq[:, k * W // 2:(k + 1) * W // 2] = cv_
-                writer.write_yuv420p(out)
-                written_idx.append(idx)
-                if (len(written_idx) - 1) % check_every == 0:
-                    residual_dy.append(vertical_residual(out[:H, :W].copy(), out[:H, W:].copy()))
-                if preview and first_pair is None and len(written_idx) > len(plan.frame_index) // 3:
-                    first_pair = out.copy()
+                if idx in wanted:
+                    decoded = idx
+                    worker.put((frame, idx))
     finally:
         cv2.setNumThreads(threads)  # after a decode error too: never leave the process single-threaded
+    first_pair = first_pair[0] if first_pair else None
     if not written_idx:
         raise ItemFailed(f"no frame decodes in {plan.start_s:.2f}-{plan.end_s:.2f} s")
     missing = len(wanted) - len(written_idx)
@@ -305,4 +343,5 @@ def run(task: Task, ctx: StageContext) -> Outcome:
 
 
 STAGE = Stage("rectify", "video", _tasks, run, _complete,
-              help="Cut clips and turn each eye into a rectified pinhole view, correcting the lens misalignment.")
+              help="Cut clips and turn each eye into a rectified pinhole view, correcting the lens misalignment.",
+              check=_check)

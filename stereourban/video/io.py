@@ -1,4 +1,4 @@
-"""Video encoding with PyAV (libx264 from PyAV's bundled FFmpeg libraries)."""
+"""Video encoding with PyAV's bundled FFmpeg libraries, and a bounded background worker."""
 
 from __future__ import annotations
 
@@ -10,52 +10,45 @@ from pathlib import Path
 import numpy as np
 
 
-class H264Writer:
-    """Encode RGB frames to an MP4, frame i at time i / fps (a constant-rate source clock)."""
+class VideoWriter:
+    """Encode frames with one of PyAV's encoders, frame i at time i / fps (a constant-rate clock)."""
 
-    def __init__(self, path: str | Path, width: int, height: int, fps: float, crf: int = 20,
-                 preset: str = "veryfast", faststart: bool = False, gop: int = 0, threads: int = 0):
+    def __init__(self, path: str | Path, width: int, height: int, fps: float, codec: str = "libx264",
+                 options: dict[str, str] | None = None, format: str | None = None,
+                 container_options: dict[str, str] | None = None):
         import av
 
         self.rate = Fraction(fps).limit_denominator(1001)
-        opts = {"movflags": "+faststart"} if faststart else {}
-        self.container = av.open(str(path), mode="w", format="mp4", options=opts)
-        self.stream = self.container.add_stream("libx264", rate=self.rate)
+        self.container = av.open(str(path), mode="w", format=format, options=container_options or {})
+        self.stream = self.container.add_stream(codec, rate=self.rate)
         self.stream.width, self.stream.height, self.stream.pix_fmt = width, height, "yuv420p"
-        self.stream.options = {"crf": str(crf), "preset": preset}
-        if gop:
-            self.stream.options["g"] = str(gop)  # keyframe interval (frames)
-        if threads:
-            self.stream.options["threads"] = str(threads)
+        self.stream.options = dict(options or {})
         self.count = 0
 
-    def write(self, rgb: np.ndarray) -> None:
-        import av
-
-        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")
+    def _encode(self, frame) -> None:
         frame.pts = self.count
         frame.time_base = 1 / self.rate
         for packet in self.stream.encode(frame):
             self.container.mux(packet)
         self.count += 1
+
+    def write(self, rgb: np.ndarray) -> None:
+        import av
+
+        self._encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24"))
 
     def write_yuv420p(self, planes: np.ndarray) -> None:
         """A frame already in yuv420p layout: (H * 3 / 2, W) uint8, Y rows then U then V."""
         import av
 
-        frame = av.VideoFrame.from_ndarray(planes, format="yuv420p")
-        frame.pts = self.count
-        frame.time_base = 1 / self.rate
-        for packet in self.stream.encode(frame):
-            self.container.mux(packet)
-        self.count += 1
+        self._encode(av.VideoFrame.from_ndarray(planes, format="yuv420p"))
 
     def close(self) -> None:
         for packet in self.stream.encode():
             self.container.mux(packet)
         self.container.close()
 
-    def __enter__(self) -> "H264Writer":
+    def __enter__(self) -> "VideoWriter":
         return self
 
     def __exit__(self, exc_type, *rest) -> None:
@@ -65,13 +58,27 @@ class H264Writer:
             self.container.close()
 
 
-class BackgroundWriter:
-    """Encode on a thread of its own (PyAV releases the GIL while x264 works), so that
-    decoding and remapping the next frame overlap with encoding this one. Bounded queue:
-    memory stays flat; an encoder error is raised in the caller at the next call."""
+class H264Writer(VideoWriter):
+    """x264 into an MP4."""
 
-    def __init__(self, writer: H264Writer, depth: int = 4):
-        self.writer = writer
+    def __init__(self, path: str | Path, width: int, height: int, fps: float, crf: int = 20,
+                 preset: str = "veryfast", faststart: bool = False, gop: int = 0, threads: int = 0):
+        opts = {"crf": str(crf), "preset": preset}
+        if gop:
+            opts["g"] = str(gop)  # keyframe interval (frames)
+        if threads:
+            opts["threads"] = str(threads)
+        super().__init__(path, width, height, fps, "libx264", opts, "mp4",
+                         {"movflags": "+faststart"} if faststart else None)
+
+
+class Background:
+    """Run ``fn(item)`` for each item put, in order, on a thread of its own: the caller (a
+    decoder) keeps going while OpenCV and x264 work, both of which release the GIL. The queue is
+    bounded, so memory stays flat; an error in ``fn`` is raised in the caller at its next call."""
+
+    def __init__(self, fn, depth: int = 4):
+        self.fn = fn
         self.q: queue.Queue = queue.Queue(maxsize=depth)
         self.error: BaseException | None = None
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -84,32 +91,28 @@ class BackgroundWriter:
                 return
             if self.error is None:
                 try:
-                    self.writer.write_yuv420p(item)
+                    self.fn(item)
                 except BaseException as e:  # noqa: BLE001 - handed to the caller
                     self.error = e
 
-    def write_yuv420p(self, planes: np.ndarray) -> None:
+    def put(self, item) -> None:
         if self.error:
             raise self.error
-        self.q.put(planes.copy())
+        self.q.put(item)
 
     def close(self) -> None:
+        """Wait for every item put so far; raise the first error."""
         self.q.put(None)
         self.thread.join()
         if self.error:
             raise self.error
-        self.writer.close()
 
-    def abort(self) -> None:
-        self.q.put(None)
-        self.thread.join()
-        self.writer.container.close()
-
-    def __enter__(self) -> "BackgroundWriter":
+    def __enter__(self) -> "Background":
         return self
 
-    def __exit__(self, exc_type, *rest) -> None:
-        if exc_type is None:
+    def __exit__(self, *exc) -> None:
+        if exc[0] is None:
             self.close()
-        else:
-            self.abort()
+        else:  # the caller failed: finish quietly, its error is the one to see
+            self.q.put(None)
+            self.thread.join()
