@@ -39,8 +39,9 @@ stages: $(STAMP)
 test: $(RAY_STAMP)
 	$(BIN)/python -m pytest -q tests
 
+# `make bench ONLY=rectify,odometry` re-runs those sections and keeps the rest of the report
 bench: $(STAMP)
-	$(BIN)/python -m benchmarks.run --out benchmarks/report.json
+	$(BIN)/python -m benchmarks.run --out benchmarks/report.json $(if $(ONLY),--only $(ONLY))
 
 # Re-pin the whole dependency tree from the current environment.
 lock: $(STAMP)

@@ -28,12 +28,74 @@ def _eye_image(size: int) -> np.ndarray:
     return cv2.resize(img, (size, size), interpolation=cv2.INTER_CUBIC) if size != 960 else img
 
 
-def _timeit(fn, reps: int) -> float:
+def _timeit(fn, reps: int, warm_s: float = 0.3) -> float:
+    """ms per call, after ``warm_s`` of warm-up calls (thread pools wake, caches fill: the first
+    hundred OpenCV remaps here run 40 % slower than the rest)."""
+    t0 = time.perf_counter()
     fn()
+    while time.perf_counter() - t0 < warm_s:
+        fn()
     t0 = time.perf_counter()
     for _ in range(reps):
         fn()
     return (time.perf_counter() - t0) / reps * 1000
+
+
+def _v360(frame, hfov: float, vfov: float, out_w: int, out_h: int):
+    """FFmpeg's v360 (half equirect -> flat, bilinear) on ``frame``'s size and pixel format: a
+    callable that pushes the frame and pulls the view."""
+    import av
+
+    graph = av.filter.Graph()
+    src = graph.add_buffer(width=frame.width, height=frame.height, format=frame.format.name, time_base=Fraction(1, 30))
+    v360 = graph.add("v360", f"input=hequirect:output=flat:h_fov={hfov}:v_fov={vfov:.4f}:w={out_w}:h={out_h}:interp=linear")
+    sink = graph.add("buffersink")
+    src.link_to(v360)
+    v360.link_to(sink)
+    graph.configure()
+
+    def run():
+        graph.push(frame)
+        return graph.pull()
+
+    return run
+
+
+def per_eye_yuv(eye_px: int, out_w: int, out_h: int, hfov: float = 90.0) -> dict:
+    """The same comparison in the decoder's own format, yuv420p, which is what the stage remaps
+    (and what v360 filters when FFmpeg runs it on a decoded video): luma at full size, chroma at
+    half size, for ours (two maps), v360 (one yuv420p frame) and e2p (one call per plane)."""
+    import av
+    import py360convert
+
+    from stereourban.geometry.camera import Equirect, Pinhole
+    from stereourban.geometry.rectify import build_map
+
+    i420 = cv2.cvtColor(_eye_image(eye_px), cv2.COLOR_RGB2YUV_I420)  # (1.5 eye, eye): Y, U rows, V rows
+    y = i420[:eye_px]
+    u = i420[eye_px:eye_px + eye_px // 4].reshape(eye_px // 2, eye_px // 2)
+    v = i420[eye_px + eye_px // 4:].reshape(eye_px // 2, eye_px // 2)
+    pin = Pinhole.from_hfov(out_w, out_h, hfov)
+    vfov = float(np.degrees(2 * np.arctan((out_h / 2) / pin.fy)))
+    eye = Equirect(eye_px, eye_px)
+    my, mc = build_map(eye, pin, np.eye(3)), build_map(eye, pin, np.eye(3), scale=2)
+    oy, ou, ov = np.empty((out_h, out_w), np.uint8), *(np.empty((out_h // 2, out_w // 2), np.uint8) for _ in "uv")
+    ours_ms = _timeit(lambda: (my.apply(y, oy), mc.apply(u, ou), mc.apply(v, ov)), 50)
+    run_v360 = _v360(av.VideoFrame.from_ndarray(i420, format="yuv420p"), hfov, vfov, out_w, out_h)
+    v360_ms = _timeit(run_v360, 20)
+
+    def pano(plane):  # e2p wants a full 360 panorama
+        h = plane.shape[0]
+        out = np.zeros((h, 2 * h), np.uint8)
+        out[:, h // 2: h // 2 + h] = plane
+        return out
+
+    py, pu, pv = pano(y), pano(u), pano(v)
+    e2p = lambda p, hw: py360convert.e2p(p, fov_deg=(hfov, vfov), u_deg=0, v_deg=0, out_hw=hw, mode="bilinear")
+    e2p_ms = _timeit(lambda: (e2p(py, (out_h, out_w)), e2p(pu, (out_h // 2, out_w // 2)), e2p(pv, (out_h // 2, out_w // 2))), 3)
+    return {"eye": f"{eye_px}x{eye_px} yuv420p", "view": f"{out_w}x{out_h} {hfov:g} deg", "ours_ms": round(ours_ms, 3),
+            "v360_ms": round(v360_ms, 3), "py360convert_ms": round(e2p_ms, 2),
+            "speedup_vs_v360": round(v360_ms / ours_ms, 1), "speedup_vs_py360convert": round(e2p_ms / ours_ms, 1)}
 
 
 def per_eye(eye_px: int, out_w: int, out_h: int, hfov: float = 90.0) -> dict:
@@ -49,22 +111,11 @@ def per_eye(eye_px: int, out_w: int, out_h: int, hfov: float = 90.0) -> dict:
     t0 = time.perf_counter()
     m = build_map(Equirect(eye_px, eye_px), pin, np.eye(3))
     build_ms = (time.perf_counter() - t0) * 1000
-    ours_ms = _timeit(lambda: m.apply(img), 50)
-    ours = m.apply(img)
+    ours = np.empty((out_h, out_w, 3), np.uint8)  # written in place, as the stage does
+    ours_ms = _timeit(lambda: m.apply(img, ours), 50)
 
-    graph = av.filter.Graph()
-    src = graph.add_buffer(width=eye_px, height=eye_px, format="rgb24", time_base=Fraction(1, 30))
-    v360 = graph.add("v360", f"input=hequirect:output=flat:h_fov={hfov}:v_fov={vfov:.4f}:w={out_w}:h={out_h}:interp=linear")
-    sink = graph.add("buffersink")
-    src.link_to(v360)
-    v360.link_to(sink)
-    graph.configure()
     frame = av.VideoFrame.from_ndarray(img, format="rgb24")
-
-    def run_v360():
-        graph.push(frame)
-        return graph.pull()
-
+    run_v360 = _v360(frame, hfov, vfov, out_w, out_h)
     v360_ms = _timeit(run_v360, 20)
     ff = run_v360().to_ndarray(format="rgb24")
 
@@ -73,6 +124,16 @@ def per_eye(eye_px: int, out_w: int, out_h: int, hfov: float = 90.0) -> dict:
     e2p = lambda: py360convert.e2p(pano, fov_deg=(hfov, vfov), u_deg=0, v_deg=0, out_hw=(out_h, out_w), mode="bilinear")
     e2p_ms = _timeit(e2p, 3)
     ref = e2p()
+    # where e2p's time goes: with OpenCV installed (1.0.x) it caches its maps and calls cv2.remap
+    # once per channel on a padded copy of the whole panorama, so its floor is OpenCV's remap
+    from py360convert.utils import EquirecSampler, mode_to_order
+
+    smp = EquirecSampler.from_perspective(np.deg2rad(hfov), np.deg2rad(vfov), 0.0, 0.0, 0.0, eye_px, 2 * eye_px,
+                                          out_h, out_w, mode_to_order("bilinear"))
+    ch = [np.ascontiguousarray(pano[..., i]) for i in range(3)]
+    pad_ms = _timeit(lambda: [smp._pad(c) for c in ch], 5)
+    padded = [smp._pad(c) for c in ch]
+    remap_ms = _timeit(lambda: [cv2.remap(c, smp._coor_x, smp._coor_y, cv2.INTER_LINEAR) for c in padded], 20)
 
     def agree(a: np.ndarray, b: np.ndarray) -> dict:
         ga, gb = (cv2.cvtColor(x.astype(np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32) for x in (a, b))
@@ -82,7 +143,9 @@ def per_eye(eye_px: int, out_w: int, out_h: int, hfov: float = 90.0) -> dict:
     return {"eye": f"{eye_px}x{eye_px}", "view": f"{out_w}x{out_h} {hfov:g} deg", "ours_ms": round(ours_ms, 3),
             "ours_map_build_ms_once_per_clip": round(build_ms, 1), "v360_ms": round(v360_ms, 3),
             "py360convert_ms": round(e2p_ms, 2), "speedup_vs_v360": round(v360_ms / ours_ms, 1),
-            "speedup_vs_py360convert": round(e2p_ms / ours_ms, 1), "agreement_vs_v360": agree(ours, ff),
+            "speedup_vs_py360convert": round(e2p_ms / ours_ms, 1),
+            "py360convert_parts_ms": {"pad_3_channels": round(pad_ms, 2), "cv2_remap_3_channels": round(remap_ms, 2)},
+            "agreement_vs_v360": agree(ours, ff),
             "agreement_vs_py360convert": agree(ours, ref)}
 
 
@@ -110,30 +173,37 @@ def first_clip(media: str, clip_s: float | None = None):
     return p, plans[0]
 
 
-def rectify_first_clip(media: str, out_dir: Path, clip_s: float | None = None) -> dict:
-    """The rectify stage's own function on that clip, with the default config; its figures."""
+def rectify_first_clip(media: str, out_dir: Path, clip_s: float | None = None, codec: str = "h264") -> dict:
+    """The rectify stage's own function on that clip, with the default config (but ``codec``);
+    its figures."""
     from stereourban.config import RectifyConfig
     from stereourban.stages.rectify import rectify_clip
 
     p, plan = first_clip(media, clip_s)
-    return rectify_clip(media, p, plan, RectifyConfig(), Path(out_dir), 0.063, False)
+    return rectify_clip(media, p, plan, RectifyConfig(codec=codec), Path(out_dir), 0.063, False)
 
 
-def stage_vs_decode(media: str, clip_s: float | None = None, reps: int = 3) -> dict:
-    """The stage's wall time over a decode-only pass, each run ``reps`` times interleaved (this
-    machine's speed drifts by 10-20 % between runs); the ratio is of the two minima."""
+def stage_vs_decode(media: str, clip_s: float | None = None, reps: int = 3, codecs=("h264", "ffvhuff")) -> dict:
+    """The stage's wall time over a decode-only pass, for each output codec. Each of ``reps``
+    rounds decodes, then runs the stage with each codec right after, so a ratio compares runs
+    made in the same state of this shared machine (whose speed drifts 10-20 % from minute to
+    minute); the ratio is the median over the rounds. The top-level figures are the default
+    codec's (the first)."""
     p, plan = first_clip(media, clip_s)
-    decodes, walls = [], []
+    decodes, walls = [], {c: [] for c in codecs}
     for _ in range(reps):
         decodes.append(_decode_only(media, plan.start_s, plan.end_s))
-        with tempfile.TemporaryDirectory() as d:
-            t0 = time.perf_counter()
-            figs = rectify_first_clip(media, Path(d), clip_s)
-            walls.append(time.perf_counter() - t0)
+        for codec in codecs:
+            with tempfile.TemporaryDirectory() as d:
+                t0 = time.perf_counter()
+                figs = rectify_first_clip(media, Path(d), clip_s, codec)
+                walls[codec].append(time.perf_counter() - t0)
+    by = {c: {"rectify_s": round(float(np.median(w)), 2),
+              "ratio": round(float(np.median(np.array(w) / np.array(decodes))), 2), "runs_s": [round(x, 2) for x in w]}
+          for c, w in walls.items()}
     return {"source": f"{p['width']}x{p['height']} {p['codec']} @ {p['fps']:g} fps", "clip_s": round(plan.end_s - plan.start_s, 2),
-            "frames_out": figs["frames"], "decode_only_s": round(min(decodes), 2), "rectify_s": round(min(walls), 2),
-            "ratio": round(min(walls) / min(decodes), 2),
-            "runs": {"decode_only_s": [round(x, 2) for x in decodes], "rectify_s": [round(x, 2) for x in walls]},
+            "frames_out": figs["frames"], "decode_only_s": round(float(np.median(decodes)), 2),
+            "decode_only_runs_s": [round(x, 2) for x in decodes], **by[codecs[0]], "by_codec": by,
             "estimate_s": figs["estimate_seconds"], "misalignment_deg": figs["misalignment"]["euler_xyz_deg"]}
 
 

@@ -2,12 +2,15 @@
 alternatives and the decode floor in the same run, as JSON (benchmarks/report.json).
 
 - rectify_per_eye: our precomputed-map remap vs FFmpeg's v360 filter vs py360convert.e2p for
-  the same eye and view, ms per eye and speed-ups (targets: >= 3x v360, >= 20x e2p), with
-  the views' agreement; at the default 960 px eye -> 640x480 and at 2880 px -> 960x720.
+  the same RGB eye and view, ms per eye and speed-ups (targets: >= 3x v360, >= 20x e2p), with
+  the views' agreement and where e2p's time goes; 2880 px -> 960x720, 1920 and 960 px -> 640x480.
+  rectify_per_eye_yuv420p: the same in the decoder's own format, which the stage remaps.
 - rectify_stage: the whole stage on a clip vs a decode-only pass of the same clip (target
   <= 1.3x): on the sample (1920x960 H.264 from x264 ultrafast: the cheapest decode there is,
   so the worst case for the ratio), on a 3840x2160 H.264 source, and on a source like the 4K
-  VR180 stream yt-dlp picks from YouTube (AV1, 3840x1920, ~12 Mb/s, decoded by libdav1d).
+  VR180 stream yt-dlp picks from YouTube (AV1, 3840x1920, ~12 Mb/s, decoded by libdav1d);
+  for both output codecs (h264, the default, and lossless ffvhuff), each run right after a
+  decode-only pass, the median ratio over the rounds.
 - rectify_memory: peak RSS for a 3 s and a 12 s clip (flat: no clip held in memory).
 - odometry: stereo VO frames/s (alone and with decoding; target >= 30 at 640x480) and its
   accuracy against ground truth (evo, SE(3); targets 0.5 % ATE and scale), with and without
@@ -85,58 +88,78 @@ def bench_decode_and_probe(video: Path) -> dict:
             "probe_s": round(pr, 2), "probe_over_decode": round(pr / decode, 3)}
 
 
+SECTIONS = ("rectify", "odometry", "shards", "scale_out", "policy", "synth")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="benchmarks/report.json")
     ap.add_argument("--sample", default="data/sample-source/walk-01.mp4")
+    ap.add_argument("--only", default="", help=f"comma-separated sections to re-run ({', '.join(SECTIONS)}); "
+                    "the others are kept from --out")
     args = ap.parse_args()
-    report = {"machine": {"cpus": __import__("os").cpu_count(), "python": platform.python_version(),
-                          "platform": platform.platform()}}
+    only = [x for x in args.only.split(",") if x]
+    unknown = sorted(set(only) - set(SECTIONS))
+    if unknown:
+        ap.error(f"--only: unknown section(s) {', '.join(unknown)} (choose from {', '.join(SECTIONS)})")
+    want = lambda name: not only or name in only
+    report = json.loads(Path(args.out).read_text()) if only and Path(args.out).is_file() else {}
+    report["machine"] = {"cpus": __import__("os").cpu_count(), "python": platform.python_version(),
+                         "platform": platform.platform()}
     from benchmarks import rectify as rb
 
-    report["rectify_per_eye"] = [rb.per_eye(2880, 960, 720), rb.per_eye(1920, 640, 480), rb.per_eye(960, 640, 480)]
-    sample = Path(args.sample)
-    if not sample.is_file():
-        from stereourban.synth.video import SynthConfig, render_video
+    if want("rectify"):
+        report["rectify_per_eye"] = [rb.per_eye(2880, 960, 720), rb.per_eye(1920, 640, 480), rb.per_eye(960, 640, 480)]
+        report["rectify_per_eye_yuv420p"] = [rb.per_eye_yuv(2880, 960, 720), rb.per_eye_yuv(1920, 640, 480),
+                                             rb.per_eye_yuv(960, 640, 480)]
+        sample = Path(args.sample)
+        if not sample.is_file():
+            from stereourban.synth.video import SynthConfig, render_video
 
-        tmp = Path(tempfile.mkdtemp())
-        sample = render_video(SynthConfig(seconds=4.0), tmp, "walk", jobs=2, progress=False)
-    report["decode_and_probe"] = bench_decode_and_probe(sample)
-    crowd = sample.with_name("crowd-01.mp4")  # 960x1080 eyes: upscaled 2x it is YouTube's 16:9 VR180
-    uhd = rb.make_uhd_source(crowd if crowd.is_file() else sample, Path("data/bench/uhd-3840x2160.mp4"))
-    # at the default clip length (60 s): the sources looped without re-encoding
-    long_sample = rb.loop_source(sample, Path("data/bench/sample-60s.mp4"), 5)
-    long_uhd = rb.loop_source(uhd, Path("data/bench/uhd-60s.mp4"), 5)
-    av1 = rb.make_av1_source(sample, Path("data/bench/av1-3840x1920.mp4"))
-    long_av1 = rb.loop_source(av1, Path("data/bench/av1-60s.mp4"), 5)
-    report["rectify_stage"] = [rb.stage_vs_decode(str(sample)), rb.stage_vs_decode(str(long_sample)),
-                               rb.stage_vs_decode(str(long_uhd)), rb.stage_vs_decode(str(long_av1))]
-    report["rectify_memory"] = rb.memory_vs_length(str(sample))
-    from benchmarks import odometry as ob
+            tmp = Path(tempfile.mkdtemp())
+            sample = render_video(SynthConfig(seconds=4.0), tmp, "walk", jobs=2, progress=False)
+        report["decode_and_probe"] = bench_decode_and_probe(sample)
+        crowd = sample.with_name("crowd-01.mp4")  # 960x1080 eyes: upscaled 2x it is YouTube's 16:9 VR180
+        uhd = rb.make_uhd_source(crowd if crowd.is_file() else sample, Path("data/bench/uhd-3840x2160.mp4"))
+        # at the default clip length (60 s): the sources looped without re-encoding
+        long_sample = rb.loop_source(sample, Path("data/bench/sample-60s.mp4"), 5)
+        long_uhd = rb.loop_source(uhd, Path("data/bench/uhd-60s.mp4"), 5)
+        av1 = rb.make_av1_source(sample, Path("data/bench/av1-3840x1920.mp4"))
+        long_av1 = rb.loop_source(av1, Path("data/bench/av1-60s.mp4"), 5)
+        report["rectify_stage"] = [rb.stage_vs_decode(str(sample)), rb.stage_vs_decode(str(long_sample)),
+                                   rb.stage_vs_decode(str(long_uhd)), rb.stage_vs_decode(str(long_av1))]
+        report["rectify_memory"] = rb.memory_vs_length(str(sample))
+    if want("odometry"):
+        from benchmarks import odometry as ob
 
-    report["odometry"] = ob.bench()  # needs `make stages` (the sample workspace); empty otherwise
-    from benchmarks import shards as sb
+        report["odometry"] = ob.bench()  # needs `make stages` (the sample workspace); empty otherwise
+    if want("shards") and Path("data/sample/shards/_dataset.json").is_file():
+        from benchmarks import shards as sb
 
-    if Path("data/sample/shards/_dataset.json").is_file():
         report["shards_write"] = sb.bench_write()
         report["shards_read"] = sb.bench_read()
-    from benchmarks import policy as pb
-    from benchmarks import scale
+    if want("scale_out"):
+        from benchmarks import scale
 
-    report["scale_out"] = scale.bench()
+        report["scale_out"] = scale.bench()
+    if want("policy"):
+        from benchmarks import policy as pb
 
-    report["policy"] = pb.bench()
-    report["synth_render"] = bench_render()
+        report["policy"] = pb.bench()
+    if want("synth"):
+        report["synth_render"] = bench_render()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
-    for e in report["rectify_per_eye"]:
+    for e in report.get("rectify_per_eye", []) + report.get("rectify_per_eye_yuv420p", []):
         print(f"rectify {e['eye']} -> {e['view']}: ours {e['ours_ms']} ms/eye, v360 {e['v360_ms']} ms "
               f"({e['speedup_vs_v360']}x), py360convert {e['py360convert_ms']} ms ({e['speedup_vs_py360convert']}x)")
-    for e in report["rectify_stage"]:
-        print(f"rectify stage on {e['source']}: {e['rectify_s']} s vs decode-only {e['decode_only_s']} s = {e['ratio']}x")
-    m = report["rectify_memory"]
-    print(f"rectify memory: {m} (long/short {m['ratio_long_over_short']})")
-    for o in report["odometry"]["clips"]:
+    for e in report.get("rectify_stage", []):
+        codecs = ", ".join(f"{c} {v['rectify_s']} s = {v['ratio']}x" for c, v in e["by_codec"].items())
+        print(f"rectify stage on {e['source']} ({e['clip_s']} s): decode-only {e['decode_only_s']} s; {codecs}")
+    if report.get("rectify_memory"):
+        m = report["rectify_memory"]
+        print(f"rectify memory: {m} (long/short {m['ratio_long_over_short']})")
+    for o in report.get("odometry", {}).get("clips", []):
         if o.get("method") == "colmap":
             print(f"odometry {o['clip']} (colmap fallback): {o['registered']}/{o['frames']} frames registered in "
                   f"{o['seconds']} s ({o['fps']} frames/s); ATE {o.get('ate_pct_of_length')}%, scale error "
@@ -145,22 +168,25 @@ def main() -> None:
         print(f"odometry {o['clip']} (BA {'on' if o['bundle_adjustment'] else 'off'}): {o['vo_fps']} frames/s VO, "
               f"{o['with_decode_fps']} with decoding; ATE {o['ate_pct_of_length']}% of {o['path_length_m']:.1f} m, "
               f"scale error {o['scale_error_pct']}%, RPE {o['rpe_m_per_m']} m/m")
-    for k, v in report["odometry"]["summary"].items():
+    for k, v in report.get("odometry", {}).get("summary", {}).items():
         print(f"odometry {k} over {v['clips']} clips: {v}")
     for c in report.get("shards_write", {}).get("clips", []):
         print(f"shard writing {c['clip']}: {c['rows']} rows, {c['rows_per_s']} rows/s, {c['mb_per_s']} MB/s, "
               f"time shares {c['time_share']}")
     if report.get("shards_read"):
         print(f"shard reading: {report['shards_read']}")
-    if report["scale_out"]:
+    if report.get("scale_out"):
         print(f"scale-out (odometry + shard on the sample): {report['scale_out']}")
-    for v in report["policy"]["variants"]:
+    for v in report.get("policy", {}).get("variants", []):
         print(f"policy {v['preset']}: {v['train_samples_per_s']} training samples/s, {v['inference_ms_per_sample']} ms "
               f"per sample, peak RSS {v['peak_rss_mb']} MB (paper, A100: {report['policy']['paper']})")
-    r, d = report["synth_render"], report["decode_and_probe"]
-    print(f"synth: {r['ms_per_stereo_frame_1_process']} ms per 960x960 stereo frame; 10 s clip ~"
-          f"{r['projected_10s_30fps_clip_s_2_processes']} s with 2 processes")
-    print(f"decode floor: {d['decode_fps']} fps on {d['video']}; probe = {d['probe_over_decode']}x a full decode")
+    if report.get("synth_render"):
+        r = report["synth_render"]
+        print(f"synth: {r['ms_per_stereo_frame_1_process']} ms per 960x960 stereo frame; 10 s clip ~"
+              f"{r['projected_10s_30fps_clip_s_2_processes']} s with 2 processes")
+    if report.get("decode_and_probe"):
+        d = report["decode_and_probe"]
+        print(f"decode floor: {d['decode_fps']} fps on {d['video']}; probe = {d['probe_over_decode']}x a full decode")
     print(f"report: {args.out}")
 
 

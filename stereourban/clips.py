@@ -5,9 +5,10 @@
 - the pairs, one video, each frame the left and right rectified views side by side (2W x H,
   yuv420p); frame i of the file is the i-th sampled frame, whatever its nominal rate says.
   By ``rectify.codec``:
-  - ``ffvhuff`` (default): ``rectified.avi``, FFmpeg's lossless Huffyuv. Encodes 2-3x faster
-    than x264 ultrafast and decodes as fast; about 300 kB a 640x480 pair (~2.6x CRF 12 H.264).
-  - ``h264``: ``rectified.mp4``, x264 at CRF ``rectify.crf`` (default 12: near-lossless luma).
+  - ``h264`` (default): ``rectified.mp4``, x264 at CRF ``rectify.crf`` (12: near-lossless luma),
+    about 110 kB a 640x480 pair.
+  - ``ffvhuff``: ``rectified.avi``, FFmpeg's lossless Huffyuv. Encodes 2-3x faster than x264
+    ultrafast and decodes as fast; about 300 kB a pair (2.6x).
 - ``frames.json``: ``frame_index`` (source video frame numbers) and ``timestamp_s``
   (= frame_index / source fps: the source clock), one entry per frame of the video.
 - ``calib.json``: intrinsics ``K`` (fx, fy, cx, cy; OpenCV pixel centres), size, ``baseline_m``,
@@ -25,7 +26,7 @@ from typing import Iterator
 import numpy as np
 
 
-VIDEO_NAMES = {"ffvhuff": "rectified.avi", "h264": "rectified.mp4"}  # rectify.codec -> file
+VIDEO_NAMES = {"h264": "rectified.mp4", "ffvhuff": "rectified.avi"}  # rectify.codec -> file
 
 
 @dataclass
@@ -38,7 +39,7 @@ class RectifiedClip:
         for name in VIDEO_NAMES.values():
             if (self.root / name).is_file():
                 return self.root / name
-        return self.root / VIDEO_NAMES["ffvhuff"]
+        return self.root / VIDEO_NAMES["h264"]
 
     @property
     def calib(self) -> dict:

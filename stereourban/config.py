@@ -94,7 +94,7 @@ class RectifyConfig:
     width: int = 640
     height: int = 480
     hfov_deg: float = 90.0  # horizontal field of view of the pinhole views; square pixels, centred
-    codec: str = "ffvhuff"  # rectified pairs: ffvhuff (lossless, fastest, rectified.avi) or h264 (rectified.mp4)
+    codec: str = "h264"  # rectified pairs: h264 (x264, rectified.mp4) or ffvhuff (lossless, fastest, rectified.avi)
     crf: int = 12  # h264 only: x264 quality (lower = better; 12 is near-lossless luma: PSNR ~50 dB)
     preset: str = "ultrafast"  # h264 only: x264 preset (encoding must not slow the stage below the decode floor)
     estimate_misalignment: bool = True  # fit the right lens's rotation per clip (else assume none)

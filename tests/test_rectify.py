@@ -214,21 +214,22 @@ def test_a_gap_in_the_source_keeps_the_source_clock(tmp_path, render):
     assert fr["timestamp_s"][10] == 2.0
 
 
-def test_the_default_codec_is_lossless_and_h264_is_near_it(misaligned, tmp_path):
-    """ffvhuff stores exactly what the remap made (rectified.avi); h264 (rectified.mp4) is within
-    x264's CRF 12 of it. Both read back through the same reader."""
+def test_ffvhuff_stores_exactly_the_remap_and_h264_is_near_it(misaligned, tmp_path):
+    """codec ffvhuff stores exactly what the remap made (rectified.avi); the default h264
+    (rectified.mp4) is within x264's CRF 12 of it. Both read back through the same reader."""
     from stereourban.geometry.rectify import build_map
     from stereourban.video.probe import eye_rects
 
     mp4, ctx, _ = misaligned
-    lossless = RectifiedClip(ctx.workspace.clip_dir("v-c000"))
-    assert lossless.video.name == "rectified.avi"
-    cal = lossless.calib
+    h264 = RectifiedClip(ctx.workspace.clip_dir("v-c000"))
+    assert h264.video.name == "rectified.mp4"
+    cal = h264.calib
     p = probe_file(mp4).to_dict()
     plans, _ = plan_clips("v", p["duration_s"], p["fps"], 60, 0.5, 10)
-    rectify_clip(str(mp4), p, plans[0], RectifyConfig(codec="h264"), tmp_path, 0.063, False)
-    h264 = RectifiedClip(tmp_path)
-    assert h264.video.name == "rectified.mp4" and h264.exists()
+    rectify_clip(str(mp4), p, plans[0], RectifyConfig(codec="ffvhuff"), tmp_path, 0.063, False)
+    lossless = RectifiedClip(tmp_path)
+    assert lossless.video.name == "rectified.avi" and lossless.exists()
+    assert lossless.calib["R_right_in_left"] == cal["R_right_in_left"]  # the same estimate, the same maps
     # what the remap makes of source frame 0, with the clip's own rotation
     eye = Equirect(p["eye_width"], p["eye_height"], p["eye_hfov_deg"], p["eye_vfov_deg"])
     pin = Pinhole(cal["width"], cal["height"], *cal["K"])
@@ -254,5 +255,5 @@ def test_an_unknown_codec_is_a_config_error(tmp_path):
     from stereourban.config import ConfigError
 
     ctx = ctx_for(tmp_path, codec="prores")
-    with pytest.raises(ConfigError, match="rectify.codec: unknown codec 'prores' .choose from ffvhuff, h264"):
+    with pytest.raises(ConfigError, match="rectify.codec: unknown codec 'prores' .choose from h264, ffvhuff"):
         rectify.STAGE.check(ctx.config)

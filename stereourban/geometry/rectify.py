@@ -39,8 +39,13 @@ class RectifyMaps:
     map1: np.ndarray
     map2: np.ndarray
 
-    def apply(self, frame: np.ndarray) -> np.ndarray:
-        return cv2.remap(frame, self.map1, self.map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    def apply(self, frame: np.ndarray, dst: np.ndarray | None = None) -> np.ndarray:
+        return cv2.remap(frame, self.map1, self.map2, cv2.INTER_LINEAR, dst=dst, borderMode=cv2.BORDER_CONSTANT)
+
+    def beside(self, right: "RectifyMaps") -> "RectifyMaps":
+        """One table for both views side by side: a single remap fills a side-by-side plane
+        (both maps read the full decoded frame, so they join as they are)."""
+        return RectifyMaps(np.hstack([self.map1, right.map1]), np.hstack([self.map2, right.map2]))
 
 
 def _rays_at(pinhole: Pinhole, scale: int) -> np.ndarray:

@@ -216,11 +216,10 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
     R, mis_fig = _estimate(media, plan, cfg, eye, rects)
     t_est = time.perf_counter() - t0
 
-    # 2. maps: luma at full size, chroma at half size, each straight from the source eye
-    maps = {
-        "left": [build_map(eye, pin, np.eye(3), (lx, ly)), build_map(eye, pin, np.eye(3), (lx, ly), 2)],
-        "right": [build_map(eye, pin, R.T, (rx, ry)), build_map(eye, pin, R.T, (rx, ry), 2)],
-    }
+    # 2. maps: luma at full size, chroma at half size, each straight from the source eye; the
+    #    two eyes' tables joined, so one remap per plane writes the side-by-side output frame
+    luma = build_map(eye, pin, np.eye(3), (lx, ly)).beside(build_map(eye, pin, R.T, (rx, ry)))
+    chroma = build_map(eye, pin, np.eye(3), (lx, ly), 2).beside(build_map(eye, pin, R.T, (rx, ry), 2))
 
     # 3. one sequential pass: this thread decodes; a second one remaps, checks and encodes each
     #    sampled frame, so the decoder never waits for them (both release the GIL)
@@ -230,6 +229,7 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
     written_idx, residual_dy = [], []
     check_every = max(1, len(plan.frame_index) // cfg.residual_frames)
     out = np.empty((H * 3 // 2, 2 * W), np.uint8)  # yuv420p layout PyAV expects: Y, then U, then V rows
+    yq = out[:H]
     uq = out[H:H + H // 4].reshape(H // 2, W)  # chroma planes (H/2 x W) stored row-pairs-flattened
     vq = out[H + H // 4:].reshape(H // 2, W)
     first_pair = []
@@ -239,11 +239,9 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
         frame, idx = item
         f = _yuv(frame)
         y, u, v = _plane(f, 0), _plane(f, 1), _plane(f, 2)
-        for k, side in enumerate(("left", "right")):
-            my, mc = maps[side]
-            out[:H, k * W:(k + 1) * W] = my.apply(y)
-            uq[:, k * W // 2:(k + 1) * W // 2] = mc.apply(u)
-            vq[:, k * W // 2:(k + 1) * W // 2] = mc.apply(v)
+        luma.apply(y, yq)
+        chroma.apply(u, uq)
+        chroma.apply(v, vq)
         encoder.write_yuv420p(out)
         written_idx.append(idx)
         if (len(written_idx) - 1) % check_every == 0:
