@@ -183,6 +183,29 @@ def rectify_first_clip(media: str, out_dir: Path, clip_s: float | None = None, c
     return rectify_clip(media, p, plan, RectifyConfig(codec=codec), Path(out_dir), 0.063, False)
 
 
+_TIMED = """
+import sys, tempfile, time
+from pathlib import Path
+from benchmarks.rectify import _decode_only, first_clip, rectify_first_clip
+media, clip_s, what = sys.argv[1], float(sys.argv[2]) or None, sys.argv[3]
+p, plan = first_clip(media, clip_s)
+with tempfile.TemporaryDirectory() as d:
+    t0 = time.perf_counter()
+    figs = _decode_only(media, plan.start_s, plan.end_s) if what == "decode" else rectify_first_clip(media, Path(d), clip_s, what)
+    wall = time.perf_counter() - t0
+print(json.dumps({"s": wall, "figures": figs if what != "decode" else None}))
+"""
+
+
+def _timed(media: str, clip_s: float | None, what: str) -> tuple[float, dict | None]:
+    """One decode-only pass or one stage run (``what`` = a codec) in a fresh process, as a stage
+    worker runs it (nothing of this benchmark's own state: its threads, its memory)."""
+    r = subprocess.run([sys.executable, "-c", "import json" + _TIMED, media, str(clip_s or 0), what],
+                       capture_output=True, text=True, check=True)
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    return out["s"], out["figures"]
+
+
 def stage_vs_decode(media: str, clip_s: float | None = None, reps: int = 3, codecs=("h264", "ffvhuff")) -> dict:
     """The stage's wall time over a decode-only pass, for each output codec. Each of ``reps``
     rounds decodes, then runs the stage with each codec right after, so a ratio compares runs
@@ -192,12 +215,10 @@ def stage_vs_decode(media: str, clip_s: float | None = None, reps: int = 3, code
     p, plan = first_clip(media, clip_s)
     decodes, walls = [], {c: [] for c in codecs}
     for _ in range(reps):
-        decodes.append(_decode_only(media, plan.start_s, plan.end_s))
+        decodes.append(_timed(media, clip_s, "decode")[0])
         for codec in codecs:
-            with tempfile.TemporaryDirectory() as d:
-                t0 = time.perf_counter()
-                figs = rectify_first_clip(media, Path(d), clip_s, codec)
-                walls[codec].append(time.perf_counter() - t0)
+            wall, figs = _timed(media, clip_s, codec)
+            walls[codec].append(wall)
     by = {c: {"rectify_s": round(float(np.median(w)), 2),
               "ratio": round(float(np.median(np.array(w) / np.array(decodes))), 2), "runs_s": [round(x, 2) for x in w]}
           for c, w in walls.items()}

@@ -214,6 +214,35 @@ def test_a_gap_in_the_source_keeps_the_source_clock(tmp_path, render):
     assert fr["timestamp_s"][10] == 2.0
 
 
+def test_undecodable_data_mid_clip_fails_the_clip_with_where_it_is(tmp_path, render):
+    """Packets 1.2-1.5 s overwritten with noise (a damaged download): the clip fails, naming the
+    spot and the last good frame, and writes no frame list that could shift time."""
+    src = render("gappy", seconds=3.0, fps=10.0, gop_s=1.0, eye_width=480, eye_height=480)
+    bad = tmp_path / "bad.mp4"
+    rng = np.random.default_rng(0)
+    with av.open(str(src)) as i, av.open(str(bad), "w", format="mp4") as o:
+        ist = i.streams.video[0]
+        ost = o.add_stream_from_template(ist)
+        for pkt in i.demux(ist):
+            if pkt.dts is None:
+                continue
+            if 1.2 <= float(pkt.pts * ist.time_base) < 1.5:
+                data = bytearray(bytes(pkt))
+                data[8:] = rng.integers(0, 256, len(data) - 8, dtype=np.uint8).tobytes()  # NAL sizes kept
+                noise = av.Packet(bytes(data))
+                noise.pts, noise.dts, noise.time_base, noise.is_keyframe = pkt.pts, pkt.dts, pkt.time_base, pkt.is_keyframe
+                pkt = noise
+            pkt.stream = ost
+            o.mux(pkt)
+    p = probe_file(src).to_dict()
+    plans, _ = plan_clips("v", 3.0, 10.0, 60, 0.5, 10)
+    (tmp_path / "out").mkdir()
+    with pytest.raises(Exception, match=r"undecodable data near 1\.[0-4]\d s .*the last frame decoded before it is at "
+                                        r"(0\.[5-9]|1\.[01])0 s"):
+        rectify_clip(str(bad), p, plans[0], RectifyConfig(), tmp_path / "out", 0.063, False)
+    assert not (tmp_path / "out" / "frames.json").exists()
+
+
 def test_ffvhuff_stores_exactly_the_remap_and_h264_is_near_it(misaligned, tmp_path):
     """codec ffvhuff stores exactly what the remap made (rectified.avi); the default h264
     (rectified.mp4) is within x264's CRF 12 of it. Both read back through the same reader."""

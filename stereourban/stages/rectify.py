@@ -131,12 +131,36 @@ def _estimation_frames(path: str, start_s: float, end_s: float, want: int, minim
         s = c.streams.video[0]
         for t in sorted(times):
             c.seek(int(t / s.time_base), stream=s, backward=True)
-            for f in c.decode(s):
-                if f.time is not None and f.time >= t - 1e-3:
-                    if round(f.time, 3) not in have:
-                        have.add(round(f.time, 3))
-                        yield f
-                    break
+            try:
+                for f in c.decode(s):
+                    if f.time is not None and f.time >= t - 1e-3:
+                        if round(f.time, 3) not in have:
+                            have.add(round(f.time, 3))
+                            yield f
+                        break
+            except av.error.FFmpegError:
+                continue  # an undecodable stretch: the fit uses the other frames; the pass reports it
+
+
+def _decoded(c, s):
+    """The stream's frames from where ``c`` was sought to, packet by packet, so that a decode
+    error names where the undecodable data is: near the packet being sent when it surfaced
+    (frame threads and B-frame reordering report it a few frames late), after the last frame
+    decoded."""
+    import av
+
+    last = None
+    for pkt in c.demux(s):
+        try:
+            frames = s.decode(pkt)
+        except av.error.FFmpegError as e:
+            at = f"{float(pkt.pts * s.time_base):.2f} s" if pkt.pts is not None else "an unknown time"
+            before = f"the last frame decoded before it is at {last:.2f} s" if last is not None else "no frame decoded before it"
+            raise ItemFailed(f"undecodable data near {at} ({e.strerror or e}); {before}") from None
+        for f in frames:
+            if f.time is not None:
+                last = f.time
+            yield f
 
 
 def _preview(clip_dir, left: np.ndarray, right: np.ndarray) -> None:
@@ -253,28 +277,18 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
     # than their multi-threaded modes, which here only contend
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
-    decoded = -1  # the last frame number decoded, for the error message
     try:
         with clip_writer(out_dir, cfg, 2 * W, H) as encoder, Background(pair) as worker, av.open(media) as c:
             s = c.streams.video[0]
             s.thread_type = "AUTO"
             c.seek(int(plan.start_s / s.time_base), stream=s, backward=True)
-            frames = c.decode(s)
-            while True:
-                try:
-                    frame = next(frames)
-                except StopIteration:
-                    break
-                except av.error.FFmpegError as e:
-                    at = f"{(decoded + 1) / fps:.2f}" if decoded >= 0 else f"{plan.start_s:.2f}"
-                    raise ItemFailed(f"decode error after {at} s: {e}") from None
+            for frame in _decoded(c, s):
                 if frame.time is None:
                     continue
                 idx = int(round(frame.time * fps))
                 if frame.time >= plan.end_s - 0.5 / fps and idx > last_wanted:
                     break
                 if idx in wanted:
-                    decoded = idx
                     worker.put((frame, idx))
     finally:
         cv2.setNumThreads(threads)  # after a decode error too: never leave the process single-threaded
