@@ -187,21 +187,25 @@ def test_a_view_wider_than_the_eye_fails_the_clip(tmp_path, render):
         rectify_clip(str(mp4), p, plans[0], RectifyConfig(), tmp_path, 0.063, False)
 
 
-def test_a_gap_in_the_source_keeps_the_source_clock(tmp_path, render):
-    """Packets lost mid-clip (a damaged upload): the frames after the gap keep their own times."""
-    src = render("gappy", seconds=3.0, fps=10.0, gop_s=1.0, eye_width=480, eye_height=480)
-    gappy = tmp_path / "gappy.mp4"
-    with av.open(str(src)) as i, av.open(str(gappy), "w", format="mp4") as o:
+def _damaged_copy(src, dst, change) -> None:
+    """``src`` remuxed into ``dst``, each packet replaced by ``change(packet, time_s)`` (None drops it)."""
+    with av.open(str(src)) as i, av.open(str(dst), "w", format="mp4") as o:
         ist = i.streams.video[0]
         ost = o.add_stream_from_template(ist)
         for pkt in i.demux(ist):
             if pkt.dts is None:
                 continue
-            t = float(pkt.pts * ist.time_base)
-            if 1.0 <= t < 2.0:
-                continue  # one whole GOP gone
-            pkt.stream = ost
-            o.mux(pkt)
+            pkt = change(pkt, float(pkt.pts * ist.time_base))
+            if pkt is not None:
+                pkt.stream = ost
+                o.mux(pkt)
+
+
+def test_a_gap_in_the_source_keeps_the_source_clock(tmp_path, render):
+    """Packets lost mid-clip (a damaged upload): the frames after the gap keep their own times."""
+    src = render("gappy", seconds=3.0, fps=10.0, gop_s=1.0, eye_width=480, eye_height=480)
+    gappy = tmp_path / "gappy.mp4"
+    _damaged_copy(src, gappy, lambda pkt, t: None if 1.0 <= t < 2.0 else pkt)  # one whole GOP gone
     with pytest.raises(Exception, match="truncated or corrupt"):
         probe_file(gappy)  # probe already refuses such a file; rectify must still be safe with one
     p = probe_file(src).to_dict()
@@ -220,20 +224,17 @@ def test_undecodable_data_mid_clip_fails_the_clip_with_where_it_is(tmp_path, ren
     src = render("gappy", seconds=3.0, fps=10.0, gop_s=1.0, eye_width=480, eye_height=480)
     bad = tmp_path / "bad.mp4"
     rng = np.random.default_rng(0)
-    with av.open(str(src)) as i, av.open(str(bad), "w", format="mp4") as o:
-        ist = i.streams.video[0]
-        ost = o.add_stream_from_template(ist)
-        for pkt in i.demux(ist):
-            if pkt.dts is None:
-                continue
-            if 1.2 <= float(pkt.pts * ist.time_base) < 1.5:
-                data = bytearray(bytes(pkt))
-                data[8:] = rng.integers(0, 256, len(data) - 8, dtype=np.uint8).tobytes()  # NAL sizes kept
-                noise = av.Packet(bytes(data))
-                noise.pts, noise.dts, noise.time_base, noise.is_keyframe = pkt.pts, pkt.dts, pkt.time_base, pkt.is_keyframe
-                pkt = noise
-            pkt.stream = ost
-            o.mux(pkt)
+
+    def noise(pkt, t):
+        if not 1.2 <= t < 1.5:
+            return pkt
+        data = bytearray(bytes(pkt))
+        data[8:] = rng.integers(0, 256, len(data) - 8, dtype=np.uint8).tobytes()  # NAL sizes kept
+        out = av.Packet(bytes(data))
+        out.pts, out.dts, out.time_base, out.is_keyframe = pkt.pts, pkt.dts, pkt.time_base, pkt.is_keyframe
+        return out
+
+    _damaged_copy(src, bad, noise)
     p = probe_file(src).to_dict()
     plans, _ = plan_clips("v", 3.0, 10.0, 60, 0.5, 10)
     (tmp_path / "out").mkdir()
