@@ -5,14 +5,11 @@ the full model; CityWalker 0.06 s, 1.68 GB) are reported beside them, not as a c
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 import time
 
 import torch
 
-from benchmarks import peak_rss_mb
+from benchmarks import in_child, peak_rss_mb
 
 PAPER = {"stereo4dwalker_a100_s_per_sample": 0.2, "stereo4dwalker_a100_vram_gb": 2.89,
          "citywalker_a100_s_per_sample": 0.06, "citywalker_a100_vram_gb": 1.68}
@@ -64,9 +61,7 @@ def bench_variant(preset: str, batch: int = 16, steps: int = 6) -> dict:
 
 def _in_own_process(preset: str) -> dict:
     """One variant in a fresh process, so that its peak memory is its own."""
-    code = f"import json; from benchmarks.policy import bench_variant; print(json.dumps(bench_variant({preset!r})))"
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    return json.loads(r.stdout.strip().splitlines()[-1])
+    return in_child(f"import json; from benchmarks.policy import bench_variant; print(json.dumps(bench_variant({preset!r})))")
 
 
 def bench() -> dict:

@@ -3,10 +3,6 @@ the whole rectify stage vs a decode-only pass of the same clip; memory vs clip l
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
-import tempfile
 import time
 from fractions import Fraction
 from pathlib import Path
@@ -184,26 +180,30 @@ def rectify_first_clip(media: str, out_dir: Path, clip_s: float | None = None, c
 
 
 _TIMED = """
-import sys, tempfile, time
+import json, sys, tempfile, time
 from pathlib import Path
+from benchmarks import peak_rss_mb
 from benchmarks.rectify import _decode_only, first_clip, rectify_first_clip
 media, clip_s, what = sys.argv[1], float(sys.argv[2]) or None, sys.argv[3]
 p, plan = first_clip(media, clip_s)
+figs = None
 with tempfile.TemporaryDirectory() as d:
     t0 = time.perf_counter()
-    figs = _decode_only(media, plan.start_s, plan.end_s) if what == "decode" else rectify_first_clip(media, Path(d), clip_s, what)
+    if what == "decode":
+        _decode_only(media, plan.start_s, plan.end_s)
+    else:
+        figs = rectify_first_clip(media, Path(d), clip_s, what)
     wall = time.perf_counter() - t0
-print(json.dumps({"s": wall, "figures": figs if what != "decode" else None}))
+print(json.dumps({"s": wall, "figures": figs, "peak_rss_mb": peak_rss_mb()}))
 """
 
 
-def _timed(media: str, clip_s: float | None, what: str) -> tuple[float, dict | None]:
+def _timed(media: str, clip_s: float | None, what: str) -> dict:
     """One decode-only pass or one stage run (``what`` = a codec) in a fresh process, as a stage
-    worker runs it (nothing of this benchmark's own state: its threads, its memory)."""
-    r = subprocess.run([sys.executable, "-c", "import json" + _TIMED, media, str(clip_s or 0), what],
-                       capture_output=True, text=True, check=True)
-    out = json.loads(r.stdout.strip().splitlines()[-1])
-    return out["s"], out["figures"]
+    worker runs it: its wall time ``s``, the stage's ``figures`` and the process's peak memory."""
+    from benchmarks import in_child
+
+    return in_child(_TIMED, media, str(clip_s or 0), what)
 
 
 def stage_vs_decode(media: str, clip_s: float | None = None, reps: int = 3, codecs=("h264", "ffvhuff")) -> dict:
@@ -215,10 +215,11 @@ def stage_vs_decode(media: str, clip_s: float | None = None, reps: int = 3, code
     p, plan = first_clip(media, clip_s)
     decodes, walls = [], {c: [] for c in codecs}
     for _ in range(reps):
-        decodes.append(_timed(media, clip_s, "decode")[0])
+        decodes.append(_timed(media, clip_s, "decode")["s"])
         for codec in codecs:
-            wall, figs = _timed(media, clip_s, codec)
-            walls[codec].append(wall)
+            run = _timed(media, clip_s, codec)
+            walls[codec].append(run["s"])
+            figs = run["figures"]
     by = {c: {"rectify_s": round(float(np.median(w)), 2),
               "ratio": round(float(np.median(np.array(w) / np.array(decodes))), 2), "runs_s": [round(x, 2) for x in w]}
           for c, w in walls.items()}
@@ -311,21 +312,8 @@ def make_av1_source(src: Path, out: Path, seconds: float = 12.0, kbps: int = 120
                             {"preset": 9, "svtav1-params": lambda fps: f"keyint={int(5 * fps)}"}, kbps * 1000)
 
 
-_RSS = """
-import json, sys, tempfile
-from benchmarks import peak_rss_mb
-from benchmarks.rectify import rectify_first_clip
-with tempfile.TemporaryDirectory() as d:
-    rectify_first_clip(sys.argv[1], d, float(sys.argv[2]))
-print(json.dumps(peak_rss_mb()))
-"""
-
-
 def memory_vs_length(media: str, lengths=(3.0, 12.0)) -> dict:
-    out = {}
-    for L in lengths:
-        r = subprocess.run([sys.executable, "-c", _RSS, media, str(L)], capture_output=True, text=True, check=True)
-        out[f"peak_rss_mb_{L:g}s"] = round(json.loads(r.stdout.strip().splitlines()[-1]), 1)
+    out = {f"peak_rss_mb_{L:g}s": round(_timed(media, L, "h264")["peak_rss_mb"], 1) for L in lengths}
     vals = list(out.values())
     out["ratio_long_over_short"] = round(vals[-1] / vals[0], 3)
     return out

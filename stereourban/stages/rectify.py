@@ -256,10 +256,11 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
     yq = out[:H]
     uq = out[H:H + H // 4].reshape(H // 2, W)  # chroma planes (H/2 x W) stored row-pairs-flattened
     vq = out[H + H // 4:].reshape(H // 2, W)
-    first_pair = []
+    first_pair = None
     last_wanted = max(wanted)
 
     def pair(item) -> None:
+        nonlocal first_pair
         frame, idx = item
         f = _yuv(frame)
         y, u, v = _plane(f, 0), _plane(f, 1), _plane(f, 2)
@@ -269,9 +270,9 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
         encoder.write_yuv420p(out)
         written_idx.append(idx)
         if (len(written_idx) - 1) % check_every == 0:
-            residual_dy.append(vertical_residual(out[:H, :W].copy(), out[:H, W:].copy()))
-        if preview and not first_pair and len(written_idx) > len(plan.frame_index) // 3:
-            first_pair.append(out.copy())
+            residual_dy.append(vertical_residual(yq[:, :W].copy(), yq[:, W:].copy()))
+        if preview and first_pair is None and len(written_idx) > len(plan.frame_index) // 3:
+            first_pair = out.copy()
 
     # the decoder keeps both cores busy: single-threaded remaps and x264 cost a third less CPU
     # than their multi-threaded modes, which here only contend
@@ -292,7 +293,6 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
                     worker.put((frame, idx))
     finally:
         cv2.setNumThreads(threads)  # after a decode error too: never leave the process single-threaded
-    first_pair = first_pair[0] if first_pair else None
     if not written_idx:
         raise ItemFailed(f"no frame decodes in {plan.start_s:.2f}-{plan.end_s:.2f} s")
     missing = len(wanted) - len(written_idx)

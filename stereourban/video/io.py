@@ -100,10 +100,13 @@ class Background:
             raise self.error
         self.q.put(item)
 
+    def _stop(self) -> None:
+        self.q.put(None)  # after every item put so far
+        self.thread.join()
+
     def close(self) -> None:
         """Wait for every item put so far; raise the first error."""
-        self.q.put(None)
-        self.thread.join()
+        self._stop()
         if self.error:
             raise self.error
 
@@ -114,5 +117,4 @@ class Background:
         if exc[0] is None:
             self.close()
         else:  # the caller failed: finish quietly, its error is the one to see
-            self.q.put(None)
-            self.thread.join()
+            self._stop()
