@@ -17,11 +17,10 @@ import numpy as np
 
 def bench_clip(clip_dir: Path, gt_tum: Path, colmap: bool = True) -> list[dict]:
     from stereourban.clips import RectifiedClip
-    from stereourban.config import OdometryConfig
+    from stereourban.stages.odometry import OdometryConfig
     from stereourban.geometry.poses import write_tum
     from stereourban.odometry.evaluate import evaluate_tum
     from stereourban.odometry.stereo_vo import StereoVO
-    from stereourban.stages.odometry import vo_settings
 
     clip = RectifiedClip(clip_dir)
     cal = clip.calib
@@ -32,7 +31,7 @@ def bench_clip(clip_dir: Path, gt_tum: Path, colmap: bool = True) -> list[dict]:
     decode = time.perf_counter() - t0
     out = []
     for ba in (False, True):
-        vo = StereoVO(K, cal["baseline_m"], vo_settings(OdometryConfig(bundle_adjustment=ba)))
+        vo = StereoVO(K, cal["baseline_m"], OdometryConfig(bundle_adjustment=ba))
         t0 = time.perf_counter()
         ts = []
         for _, t, left, right in frames:

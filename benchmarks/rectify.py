@@ -172,7 +172,7 @@ def first_clip(media: str, clip_s: float | None = None):
 def rectify_first_clip(media: str, out_dir: Path, clip_s: float | None = None, codec: str = "h264") -> dict:
     """The rectify stage's own function on that clip, with the default config (but ``codec``);
     its figures."""
-    from stereourban.config import RectifyConfig
+    from stereourban.stages.rectify import RectifyConfig
     from stereourban.stages.rectify import rectify_clip
 
     p, plan = first_clip(media, clip_s)

@@ -150,44 +150,53 @@ def main() -> None:
         report["synth_render"] = bench_render()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+    lines: list[str] = []
+
+    def say(line: str) -> None:  # printed, and kept for report.md
+        print(line)
+        lines.append(line)
+
     for e in report.get("rectify_per_eye", []) + report.get("rectify_per_eye_yuv420p", []):
-        print(f"rectify {e['eye']} -> {e['view']}: ours {e['ours_ms']} ms/eye, v360 {e['v360_ms']} ms "
+        say(f"rectify {e['eye']} -> {e['view']}: ours {e['ours_ms']} ms/eye, v360 {e['v360_ms']} ms "
               f"({e['speedup_vs_v360']}x), py360convert {e['py360convert_ms']} ms ({e['speedup_vs_py360convert']}x)")
     for e in report.get("rectify_stage", []):
         codecs = ", ".join(f"{c} {v['rectify_s']} s = {v['ratio']}x" for c, v in e["by_codec"].items())
-        print(f"rectify stage on {e['source']} ({e['clip_s']} s): decode-only {e['decode_only_s']} s; {codecs}")
+        say(f"rectify stage on {e['source']} ({e['clip_s']} s): decode-only {e['decode_only_s']} s; {codecs}")
     if report.get("rectify_memory"):
         m = report["rectify_memory"]
-        print(f"rectify memory: {m} (long/short {m['ratio_long_over_short']})")
+        say(f"rectify memory: {m} (long/short {m['ratio_long_over_short']})")
     for o in report.get("odometry", {}).get("clips", []):
         if o.get("method") == "colmap":
-            print(f"odometry {o['clip']} (colmap fallback): {o['registered']}/{o['frames']} frames registered in "
+            say(f"odometry {o['clip']} (colmap fallback): {o['registered']}/{o['frames']} frames registered in "
                   f"{o['seconds']} s ({o['fps']} frames/s); ATE {o.get('ate_pct_of_length')}%, scale error "
                   f"{o.get('scale_error_pct')}%")
             continue
-        print(f"odometry {o['clip']} (BA {'on' if o['bundle_adjustment'] else 'off'}): {o['vo_fps']} frames/s VO, "
+        say(f"odometry {o['clip']} (BA {'on' if o['bundle_adjustment'] else 'off'}): {o['vo_fps']} frames/s VO, "
               f"{o['with_decode_fps']} with decoding; ATE {o['ate_pct_of_length']}% of {o['path_length_m']:.1f} m, "
               f"scale error {o['scale_error_pct']}%, RPE {o['rpe_m_per_m']} m/m")
     for k, v in report.get("odometry", {}).get("summary", {}).items():
-        print(f"odometry {k} over {v['clips']} clips: {v}")
+        say(f"odometry {k} over {v['clips']} clips: {v}")
     for c in report.get("shards_write", {}).get("clips", []):
-        print(f"shard writing {c['clip']}: {c['rows']} rows, {c['rows_per_s']} rows/s, {c['mb_per_s']} MB/s, "
+        say(f"shard writing {c['clip']}: {c['rows']} rows, {c['rows_per_s']} rows/s, {c['mb_per_s']} MB/s, "
               f"time shares {c['time_share']}")
     if report.get("shards_read"):
-        print(f"shard reading: {report['shards_read']}")
+        say(f"shard reading: {report['shards_read']}")
     if report.get("scale_out"):
-        print(f"scale-out (odometry + shard on the sample): {report['scale_out']}")
+        say(f"scale-out (odometry + shard on the sample): {report['scale_out']}")
     for v in report.get("policy", {}).get("variants", []):
-        print(f"policy {v['preset']}: {v['train_samples_per_s']} training samples/s, {v['inference_ms_per_sample']} ms "
+        say(f"policy {v['preset']}: {v['train_samples_per_s']} training samples/s, {v['inference_ms_per_sample']} ms "
               f"per sample, peak RSS {v['peak_rss_mb']} MB (paper, A100: {report['policy']['paper']})")
     if report.get("synth_render"):
         r = report["synth_render"]
-        print(f"synth: {r['ms_per_stereo_frame_1_process']} ms per 960x960 stereo frame; 10 s clip ~"
+        say(f"synth: {r['ms_per_stereo_frame_1_process']} ms per 960x960 stereo frame; 10 s clip ~"
               f"{r['projected_10s_30fps_clip_s_2_processes']} s with 2 processes")
     if report.get("decode_and_probe"):
         d = report["decode_and_probe"]
-        print(f"decode floor: {d['decode_fps']} fps on {d['video']}; probe = {d['probe_over_decode']}x a full decode")
-    print(f"report: {args.out}")
+        say(f"decode floor: {d['decode_fps']} fps on {d['video']}; probe = {d['probe_over_decode']}x a full decode")
+    md = Path(args.out).with_suffix(".md")
+    md.write_text("# `make bench` report\n\nGenerated from `" + Path(args.out).name + "` by `make bench`; "
+                  "see benchmarks/README.md for what each figure means.\n\n" + "\n".join(f"- {x}" for x in lines) + "\n")
+    print(f"report: {args.out} (and {md.name})")
 
 
 if __name__ == "__main__":

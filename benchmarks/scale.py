@@ -11,7 +11,7 @@ from pathlib import Path
 
 
 def _run(ws_src: Path, manifest: Path, executor: str, jobs: int) -> float:
-    from stereourban.config import load_config
+    from stereourban.pipeline import GRAPH, load_config
     from stereourban.executor import StageContext, run_stage
     from stereourban.manifest import load_manifest
     from stereourban.stages import odometry, shard
@@ -26,7 +26,7 @@ def _run(ws_src: Path, manifest: Path, executor: str, jobs: int) -> float:
         sources = load_manifest(manifest)
         t0 = time.perf_counter()
         for st in (odometry.STAGE, shard.STAGE):
-            run_stage(st, sources, ctx, jobs=jobs, progress=False, executor=executor)
+            run_stage(st, sources, ctx, later=GRAPH.downstream(st.name), jobs=jobs, progress=False, executor=executor)
         return time.perf_counter() - t0
 
 

@@ -12,26 +12,26 @@ from pathlib import Path
 
 def bench_write(ws_root: Path = Path("data/sample")) -> dict:
     from stereourban.clips import RectifiedClip
-    from stereourban.config import load_config
+    from stereourban.pipeline import load_config
     from stereourban.dataset.shards import write_part
     from stereourban.geometry.poses import read_tum
-    from stereourban.stages.odometry import tum_paths
-    from stereourban.stages.shard import Timer, build_rows
-    from stereourban.workspace import Workspace, read_json
+    from stereourban.dataset.rows import Timer, build_rows
+    from stereourban.filters.decision import FilterDecision
+    from stereourban.workspace import Workspace
 
     ws = Workspace(ws_root)
     cfg_path = Path("pipelines/sample.toml")
     cfg = load_config(cfg_path).shard
     out = []
     for clip_dir in sorted((ws_root / "clips").glob("*-c*")):
-        segs = [read_tum(p) for p in tum_paths(ws, clip_dir.name)]
+        segs = [read_tum(p) for p in ws.trajectories(clip_dir.name)]
         if not segs:
             continue
         clip = RectifiedClip(clip_dir)
         timer = Timer()
         t0 = time.perf_counter()
         rows = build_rows(clip, clip_dir.name, clip_dir.name.rsplit("-c", 1)[0], segs, cfg,
-                          read_json(clip_dir / "filter.json"), timer)
+                          FilterDecision.load(ws.filter_result(clip_dir.name)), timer)
         build = time.perf_counter() - t0
         with tempfile.TemporaryDirectory() as d:
             t1 = time.perf_counter()

@@ -4,6 +4,7 @@ others ran; 2: bad usage, config or manifest, before anything is written)."""
 
 from __future__ import annotations
 
+import inspect
 import json
 import sys
 from pathlib import Path
@@ -12,7 +13,7 @@ from typing import Optional
 import typer
 
 from . import __version__
-from .config import ConfigError, PipelineConfig, dump_config, load_config
+from .config import ConfigError
 from .manifest import ManifestError, Source, load_manifest, write_manifest
 from .workspace import Workspace, atomic_write_text
 
@@ -35,14 +36,17 @@ def _fail(msg: str, code: int = 2) -> None:
 
 
 def _check_executor(kind: str, what: str) -> None:
-    if kind not in ("local", "ray"):
-        raise ConfigError(f"{what} {kind!r} is not one of: local, ray")
+    from .stages.graph import EXECUTORS
+
+    if kind not in EXECUTORS:
+        raise ConfigError(f"{what} {kind!r} is not one of: {', '.join(EXECUTORS)}")
 
 
-def _prepare(manifest: Path, workspace: Path, config: Optional[Path], executor: Optional[str],
-             quiet: bool, preview: bool = False, stages: list = (), address: Optional[str] = None
-             ) -> tuple[list[Source], Workspace, PipelineConfig]:
+def _prepare(manifest: Path, workspace: Path, config: Optional[Path], executor: Optional[str], quiet: bool,
+             stages: list, options: dict, address: Optional[str] = None) -> tuple[list[Source], Workspace, object]:
     """Validate everything (config, manifest, each stage's setup: models present) before writing anything."""
+    from .pipeline import dump_config, load_config
+
     try:
         cfg = load_config(config)
         if executor is not None:
@@ -51,111 +55,99 @@ def _prepare(manifest: Path, workspace: Path, config: Optional[Path], executor: 
             cfg.executor.ray.address = address
         _check_executor(cfg.executor.kind, "executor")
         if cfg.executor.kind == "ray":
-            from .ray_executor import _ray
+            from .ray_executor import ray_module
 
-            _ray()
+            ray_module()
         sources = load_manifest(manifest)
         for stage in stages:
-            if stage.check:
-                stage.check(cfg)
+            for opt in stage.options:
+                if opt.apply is not None:
+                    opt.apply(cfg, options[opt.name])
+            stage.check(cfg)
     except (ConfigError, ManifestError) as e:
         _fail(str(e))
     if quiet:
         cfg.executor.progress = False
-    if preview:
-        cfg.rectify.preview = True
     ws = Workspace(workspace)
     ws.clean_temporaries()
     atomic_write_text(ws.config_path, dump_config(cfg))  # the resolved config, next to the outputs
-    write_manifest(ws.root / "manifest.csv", sources)  # what inspect lists as pending
+    write_manifest(ws.manifest_path, sources)  # what inspect lists as pending
     return sources, ws, cfg
 
 
 def _run_stages(names: list[str], manifest: Path, workspace: Path, config: Optional[Path], jobs: Optional[int],
-                force: bool, executor: Optional[str], quiet: bool, preview: bool = False,
-                address: Optional[str] = None) -> None:
-    from .executor import StageContext, run_stage
-    from .stages import get_stage
+                force: bool, executor: Optional[str], quiet: bool, address: Optional[str] = None,
+                **options) -> None:
+    from .executor import run_stage
+    from .pipeline import GRAPH
+    from .stages.base import StageContext
 
-    stages = [get_stage(n) for n in names]
-    sources, ws, cfg = _prepare(manifest, workspace, config, executor, quiet, preview, stages, address)
+    stages = [GRAPH.get(n) for n in names]
+    sources, ws, cfg = _prepare(manifest, workspace, config, executor, quiet, stages, options, address)
     ctx = StageContext(ws, cfg, force)
     failed = 0
-    for stage in stages:
-        summary = run_stage(stage, sources, ctx, jobs=jobs or cfg.executor.jobs, progress=cfg.executor.progress,
-                            executor=cfg.executor.kind)
-        typer.echo(summary.line(), err=True)
-        for item, reason in summary.failures:
-            typer.echo(f"  failed {item}: {reason}", err=True)
-        failed += summary.failed
+    try:
+        for stage in stages:
+            summary = run_stage(stage, sources, ctx, later=GRAPH.downstream(stage.name), jobs=jobs or cfg.executor.jobs,
+                                progress=cfg.executor.progress, executor=cfg.executor.kind)
+            typer.echo(summary.line(), err=True)
+            for item, reason in summary.failures:
+                typer.echo(f"  failed {item}: {reason}", err=True)
+            failed += summary.failed
+    finally:  # e.g. filter --calibrate reports on what was scored, also when items failed
+        for stage in stages:
+            for opt in stage.options:
+                if opt.after is not None:
+                    try:
+                        opt.after(ws, options[opt.name])
+                    except ValueError as e:
+                        _fail(str(e))
     if failed:
         typer.echo(f"{failed} item(s) failed; see `stereourban inspect --workspace {workspace}` "
                    f"and {ws.root / 'logs'}", err=True)
         raise typer.Exit(1)
 
 
-PreviewOpt = typer.Option(False, "--preview", help="Write preview.png and anaglyph.png per clip.")
+def _option_params(stages: list) -> list[inspect.Parameter]:
+    """The typer parameters of the stages' own options (--preview, --calibrate, ...)."""
+    params = []
+    for stage in stages:
+        for opt in stage.options:
+            default = typer.Option(False if opt.type is bool else None, opt.name, help=opt.help)
+            annotation = bool if opt.type is bool else Optional[opt.type]
+            params.append(inspect.Parameter(opt.name.lstrip("-").replace("-", "_"), inspect.Parameter.KEYWORD_ONLY,
+                                            default=default, annotation=annotation))
+    return params
 
 
-def _stage_command(name: str, help_text: str) -> None:
-    def command(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config: Optional[Path] = ConfigOpt,
-                jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: Optional[str] = ExecutorOpt,
-                quiet: bool = QuietOpt, address: Optional[str] = AddressOpt) -> None:
-        _run_stages([name], manifest, workspace, config, jobs, force, executor, quiet, address=address)
+def _stage_command(name: str, names: list[str], help_text: str, stages: list) -> None:
+    """Register command ``name`` running ``names`` in order, with the shared options and the stages' own."""
+    shared = [("manifest", Path, ManifestOpt), ("workspace", Path, WorkspaceOpt), ("config", Optional[Path], ConfigOpt),
+              ("jobs", Optional[int], JobsOpt), ("force", bool, ForceOpt), ("executor", Optional[str], ExecutorOpt),
+              ("quiet", bool, QuietOpt), ("address", Optional[str], AddressOpt)]
+    own = _option_params(stages)
+    flags = {p.name: opt.name for p, opt in zip(own, [o for s in stages for o in s.options])}
 
+    def command(**kw) -> None:
+        options = {flags[k]: kw.pop(k) for k in list(kw) if k in flags}
+        _run_stages(names, **kw, **options)
+
+    params = [inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, default=d, annotation=t) for n, t, d in shared]
+    command.__signature__ = inspect.Signature(params + own)
+    command.__annotations__ = {p.name: p.annotation for p in params + own}
     command.__doc__ = help_text
     app.command(name)(command)
 
 
 def _register() -> None:
-    from .stages import all_stages
+    from .pipeline import GRAPH
 
-    for stage in all_stages():
-        if stage.name not in ("rectify", "filter"):  # these two have options of their own, below
-            _stage_command(stage.name, stage.help)
-
-
-_register()  # download, probe first in --help: the pipeline's order
+    for stage in GRAPH.stages:  # the pipeline's order in --help
+        _stage_command(stage.name, [stage.name], stage.help, [stage])
+    _stage_command("run", GRAPH.names, "Every stage, in order.", GRAPH.stages)
 
 
-@app.command("rectify")
-def rectify_cmd(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config: Optional[Path] = ConfigOpt,
-                jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: Optional[str] = ExecutorOpt,
-                quiet: bool = QuietOpt, preview: bool = PreviewOpt, address: Optional[str] = AddressOpt) -> None:
-    """Cut clips and turn each eye into a rectified pinhole view, correcting the lens misalignment."""
-    _run_stages(["rectify"], manifest, workspace, config, jobs, force, executor, quiet, preview, address)
-
-
-@app.command("filter")
-def filter_cmd(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config: Optional[Path] = ConfigOpt,
-               jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: Optional[str] = ExecutorOpt,
-               quiet: bool = QuietOpt, address: Optional[str] = AddressOpt,
-               calibrate: Optional[Path] = typer.Option(None, "--calibrate", help="labels.csv (clip_id,start_s,end_s,"
-                                                        "walking): print precision/recall per threshold")) -> None:
-    """Keep the windows of egocentric forward walking (motion check, optional Qwen2-VL scorer)."""
-    try:
-        _run_stages(["filter"], manifest, workspace, config, jobs, force, executor, quiet, address=address)
-    finally:
-        if calibrate is not None:
-            from .filters.calibrate import CalibrationError, calibrate as run_calibration, print_calibration
-
-            try:
-                report = run_calibration(Workspace(workspace), calibrate)
-            except CalibrationError as e:
-                _fail(str(e))
-            atomic_write_text(Workspace(workspace).root / "filter_calibration.json", json.dumps(report, indent=2))
-            print_calibration(report)
-
-
-@app.command("run")
-def run_all(manifest: Path = ManifestOpt, workspace: Path = WorkspaceOpt, config: Optional[Path] = ConfigOpt,
-            jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, executor: Optional[str] = ExecutorOpt,
-            quiet: bool = QuietOpt, preview: bool = PreviewOpt, address: Optional[str] = AddressOpt) -> None:
-    """Every stage, in order."""
-    from .stages import all_stages
-
-    _run_stages([s.name for s in all_stages()], manifest, workspace, config, jobs, force, executor, quiet, preview,
-                address)
+_register()
 
 
 @app.command("train")
@@ -241,35 +233,20 @@ def evaluate_odometry_cmd(workspace: Path = WorkspaceOpt,
                                                   "(synthetic source), DIR/<clip_id>.tum or DIR/<video_id>.tum"),
                           as_json: bool = typer.Option(False, "--json")) -> None:
     """ATE/RPE of every trajectory against ground truth (evo; SE(3) and Sim(3)), with plots."""
-    from .ledger import Ledger
-    from .odometry.evaluate import evaluate_tum, find_ground_truth, summary
-    from .stages.odometry import tum_paths
+    from .odometry.evaluate import evaluate_workspace, report_lines
 
     ws = Workspace(workspace)
     if not ws.ledger_path.is_file():
         _fail(f"{workspace} has no ledger: run the pipeline first")
-    rows, missing = [], []
-    with Ledger(ws.ledger_path) as led:
-        clips = [(e.item, e.video_id) for e in led.entries("odometry") if e.status == "done"]
-    for clip_id, video_id in clips:
-        ref = find_ground_truth(gt, video_id, clip_id)
-        if ref is None:
-            missing.append(clip_id)
-            continue
-        for est in tum_paths(ws, clip_id):
-            rows.append(evaluate_tum(est, ref, plot=est.with_suffix(".eval.png")))
-    report = {"trajectories": rows, "mean": summary(rows), "without_ground_truth": missing}
-    atomic_write_text(ws.odometry_dir() / "eval.json", json.dumps(report, indent=2))
+    report = evaluate_workspace(ws, gt)
     if as_json:
         typer.echo(json.dumps(report, indent=2))
         return
-    for r in rows:
-        typer.echo(f"{Path(r['estimate']).name}: ATE {100 * r['ate_se3_rmse_m']:.2f} cm = "
-                   f"{r['ate_se3_pct_of_length']:.3f}% of {r['path_length_m']:.2f} m (SE3), "
-                   f"scale error {r['scale_error_pct']:.3f}%, RPE {100 * r.get('rpe_m_per_m', float('nan')):.2f} cm/m")
-    if missing:
-        typer.echo(f"no ground truth for: {', '.join(missing)}", err=True)
-    if not rows:
+    for line in report_lines(report):
+        typer.echo(line)
+    if report["without_ground_truth"]:
+        typer.echo(f"no ground truth for: {', '.join(report['without_ground_truth'])}", err=True)
+    if not report["trajectories"]:
         _fail("nothing to evaluate", 1)
 
 
@@ -301,16 +278,15 @@ def inspect_cmd(workspace: Optional[Path] = typer.Option(None, "--workspace", "-
     if workspace is None:
         _fail("give --workspace W (or --shards DIR)")
     from .inspect import print_report, workspace_report
-    from .stages import all_stages
+    from .pipeline import GRAPH
 
     if not workspace.is_dir():
         _fail(f"workspace {workspace} does not exist")
-    stages = [(s.name, s.kind) for s in all_stages()]
-    report = workspace_report(Workspace(workspace), stages)
+    report = workspace_report(Workspace(workspace), GRAPH.stages)
     if as_json:
         typer.echo(json.dumps(report, indent=2, default=str))
     else:
-        print_report(report, stages)
+        print_report(report, GRAPH.stages)
 
 
 def _eye_size(text: str) -> tuple[int, int]:

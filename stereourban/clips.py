@@ -25,8 +25,9 @@ from typing import Iterator
 
 import numpy as np
 
+from .workspace import ClipFiles
 
-VIDEO_NAMES = {"h264": "rectified.mp4", "ffvhuff": "rectified.avi"}  # rectify.codec -> file
+VIDEO_NAMES = ClipFiles.VIDEOS  # rectify.codec -> file
 
 
 @dataclass
@@ -43,14 +44,14 @@ class RectifiedClip:
 
     @property
     def calib(self) -> dict:
-        return json.loads((self.root / "calib.json").read_text())
+        return json.loads((self.root / ClipFiles.CALIB).read_text())
 
     @property
     def frames(self) -> dict:
-        return json.loads((self.root / "frames.json").read_text())
+        return json.loads((self.root / ClipFiles.FRAMES).read_text())
 
     def exists(self) -> bool:
-        return self.video.is_file() and all((self.root / n).is_file() for n in ("calib.json", "frames.json"))
+        return self.video.is_file() and all((self.root / n).is_file() for n in (ClipFiles.CALIB, ClipFiles.FRAMES))
 
     def pairs(self, gray: bool = False) -> Iterator[tuple[int, float, np.ndarray, np.ndarray]]:
         """Yield (source frame index, timestamp_s, left, right), decoding once, in order."""

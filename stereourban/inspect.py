@@ -1,46 +1,25 @@
-"""What happened to every video and clip: the ledger as a table or JSON."""
+"""What happened to every video and clip: the ledger as a table or JSON.
+
+The columns are the stages of the graph (``pipeline.GRAPH``), and each stage says which of its
+figures matter (``Stage.summary``): nothing here knows a stage by name.
+"""
 
 from __future__ import annotations
 
 from typing import Any
 
 from .ledger import FAILED, FILTERED, PENDING, Ledger
-
-UPSTREAM = "upstream"  # an earlier stage filtered or failed the item: it will not run
 from .manifest import ManifestError, load_manifest
 from .workspace import Workspace
 
-KEY_FIGURES = ("bytes", "layout", "eye", "fov_deg", "fps", "duration_s", "stereo_match_ratio", "how", "clips")
+UPSTREAM = "upstream"  # an earlier stage filtered or failed the item: it will not run
 
 
-def clip_figures(figs: dict) -> str:
-    """The few numbers that say whether a clip is good, by stage."""
-    parts = []
-    if "frames" in figs:
-        parts.append(f"frames={figs['frames']}")
-    if "start_s" in figs and "end_s" in figs:
-        parts.append(f"span={figs['start_s']:g}-{figs['end_s']:g}s")
-    dy = figs.get("residual_dy_px") or {}
-    if dy.get("p90") is not None:
-        parts.append(f"dy_p90={dy['p90']:.2f}px")
-    mis = (figs.get("misalignment") or {}).get("euler_xyz_deg")
-    if mis:
-        parts.append("lens=" + ",".join(f"{v:+.2f}" for v in mis) + "deg")
-    if "windows" in figs and "windows_kept" in figs:
-        parts.append(f"kept={figs['windows_kept']}/{figs['windows']}win {figs.get('kept_s', 0):g}s")
-    if "speed_mps" in figs:
-        parts.append(f"speed={figs['speed_mps']:.2f}m/s")
-    for k in ("segments", "length_m", "rows"):
-        if k in figs:
-            parts.append(f"{k}={_fmt(figs[k])}")
-    return " ".join(parts)
-
-
-def workspace_report(ws: Workspace, stages: list[tuple[str, str]]) -> dict[str, Any]:
+def workspace_report(ws: Workspace, stages: list) -> dict[str, Any]:
     """Per video: each video stage's status, reason and figures; its clips nested with theirs.
-    ``stages``: (name, kind) in pipeline order; counts are per item of that kind."""
+    ``stages``: the graph's stages in order; counts are per item of the stage's kind."""
     videos: dict[str, dict[str, Any]] = {}
-    snapshot = ws.root / "manifest.csv"
+    snapshot = ws.manifest_path
     if snapshot.is_file():
         try:
             for s in load_manifest(snapshot):
@@ -61,7 +40,8 @@ def workspace_report(ws: Workspace, stages: list[tuple[str, str]]) -> dict[str, 
     for v in videos.values():
         v["clips"] = list(v["clips"].values())
         video_stopped = False
-        for name, kind in stages:
+        for stage in stages:
+            name, kind = stage.name, stage.kind
             items = [v] if kind == "video" else v["clips"]
             for it in items:
                 st = it["stages"].get(name)
@@ -80,7 +60,11 @@ SYMBOL = {"done": "[green]done[/]", "filtered": "[yellow]filtered[/]", "failed":
           UPSTREAM: "[dim]-[/]"}
 
 
-def print_report(report: dict[str, Any], stages: list[tuple[str, str]]) -> None:
+def _words(stage, figures: dict[str, Any]) -> list[str]:
+    return stage.summary(figures) if stage.summary is not None and figures else []
+
+
+def print_report(report: dict[str, Any], stages: list) -> None:
     """A table: one row per video and per clip, a status per stage, then the latest figures."""
     from rich.console import Console
     from rich.table import Table
@@ -88,39 +72,31 @@ def print_report(report: dict[str, Any], stages: list[tuple[str, str]]) -> None:
     console = Console(width=None if Console().is_terminal else 160)
     table = Table(title=f"workspace {report['workspace']}", show_lines=False)
     table.add_column("video / clip", style="bold", no_wrap=True)
-    for name, _ in stages:
-        table.add_column(name, no_wrap=True)
+    for stage in stages:
+        table.add_column(stage.name, no_wrap=True)
     table.add_column("figures")
     notes = []
     for v in report["videos"]:
         rows = [(v["video_id"], v["stages"], "video")] + [(f"  {c['clip_id']}", c["stages"], "clip") for c in v["clips"]]
         for label, sts, kind in rows:
-            cells, latest, merged = [], {}, {}
-            for name, skind in stages:
-                if name not in sts and skind != kind:
+            cells, latest, every = [], [], []
+            for stage in stages:
+                name = stage.name
+                if name not in sts and stage.kind != kind:
                     cells.append("")  # e.g. a video-level stage on a clip row
                     continue
                 st = sts.get(name, {"status": PENDING})
                 cells.append(SYMBOL.get(st["status"], st["status"]))
-                if st["status"] != PENDING:
-                    latest = st.get("figures") or {}
-                    merged.update(latest)
+                if st["status"] not in (PENDING, UPSTREAM):
+                    latest = _words(stage, st.get("figures") or {})
+                    every += latest
                 if st.get("reason"):
                     notes.append((label.strip(), name, st["status"], st["reason"]))
-            figs = clip_figures(merged) if kind == "clip" else " ".join(
-                f"{k}={_fmt(latest[k])}" for k in KEY_FIGURES if k in latest)
-            table.add_row(label, *cells, figs)
+            # a video: its latest stage's figures; a clip: every stage's, in order
+            table.add_row(label, *cells, " ".join(every if kind == "clip" else latest))
     console.print(table)
     colour = {"filtered": "yellow", "failed": "red"}
     for item, stage, status, reason in notes:
         console.print(f"[{colour.get(status, 'white')}]{item} {stage} {status}:[/] {reason}", highlight=False)
     totals = "; ".join(f"{n}: " + ", ".join(f"{v} {k}" for k, v in sorted(c.items())) for n, c in report["counts"].items())
     console.print(totals, highlight=False)
-
-
-def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        return f"{v:.3g}"
-    if isinstance(v, int) and v > 10_000:
-        return f"{v / 1e6:.1f}MB"
-    return str(v)

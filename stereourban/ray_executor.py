@@ -17,12 +17,13 @@ import os
 from typing import Callable
 
 from .config import ConfigError
-from .executor import Stage, StageContext, Task, _died, _execute, _Result
+from .stages.base import Result, Stage, StageContext, Task, died, execute
 
 _ENV = {"TQDM_DISABLE": "1"}  # per-item bars of workers would interleave with the driver's
 
 
-def _ray():
+def ray_module():
+    """The ``ray`` package, or a ConfigError saying how to install it."""
     try:
         import ray
     except ImportError:
@@ -32,7 +33,7 @@ def _ray():
 
 def connect(address: str = "") -> None:
     """Join (or start) the Ray cluster once per driver process."""
-    ray = _ray()
+    ray = ray_module()
     if ray.is_initialized():
         return
     addr = address or os.environ.get("RAY_ADDRESS") or None
@@ -40,23 +41,24 @@ def connect(address: str = "") -> None:
 
 
 def _options(stage: Stage, ctx: StageContext) -> dict:
-    res = getattr(ctx.config.executor.ray, stage.name, None)
-    if not hasattr(res, "num_cpus"):  # a stage without its own table (plug-ins, tests)
-        res = ctx.config.executor.ray.default
+    # the stage's table of [executor.ray] (the graph gives every stage one), else the default table
+    res = getattr(ctx.config.executor.ray, stage.name, None) or ctx.config.executor.ray.default
     opts = {"num_cpus": res.num_cpus, "num_gpus": res.num_gpus, "max_retries": res.max_retries}
     if res.memory_gb > 0:
         opts["memory"] = int(res.memory_gb * 2**30)
     return opts
 
 
-def run_on_ray(stage: Stage, todo: list[Task], ctx: StageContext, record: Callable[[_Result], None]) -> None:
-    ray = _ray()
+def run_on_ray(stage: Stage, todo: list[Task], ctx: StageContext, record: Callable[[Result], None],
+               jobs: int = 1) -> None:
+    """The Ray runner (``executor.RUNNERS["ray"]``); ``jobs`` is unused: Ray schedules by resources."""
+    ray = ray_module()
     connect(ctx.config.executor.ray.address)
     opts = _options(stage, ctx)
     if stage.model_backed is not None and stage.model_backed(ctx.config):
         _run_actors(ray, stage, todo, ctx, record, opts)
         return
-    remote = ray.remote(_execute).options(**opts)
+    remote = ray.remote(execute).options(**opts)
     pending = {remote.remote(stage, t, ctx): t for t in todo}
     while pending:
         ready, _ = ray.wait(list(pending), num_returns=1)
@@ -65,7 +67,7 @@ def run_on_ray(stage: Stage, todo: list[Task], ctx: StageContext, record: Callab
             try:
                 res = ray.get(ref)
             except Exception as e:  # noqa: BLE001 - the worker died (crash, OOM kill) after its retries
-                res = _died(task, e)
+                res = died(task, e)
             record(res)
 
 
@@ -75,11 +77,11 @@ class _Worker:
     def __init__(self, stage: Stage, ctx: StageContext):
         self.stage, self.ctx = stage, ctx
 
-    def run(self, task: Task) -> _Result:
-        return _execute(self.stage, task, self.ctx)
+    def run(self, task: Task) -> Result:
+        return execute(self.stage, task, self.ctx)
 
 
-def _run_actors(ray, stage: Stage, todo: list[Task], ctx: StageContext, record: Callable[[_Result], None],
+def _run_actors(ray, stage: Stage, todo: list[Task], ctx: StageContext, record: Callable[[Result], None],
                 opts: dict) -> None:
     n = max(1, min(ctx.config.executor.ray.actors, len(todo)))
     actor_opts = {k: v for k, v in opts.items() if k in ("num_cpus", "num_gpus", "memory")}
@@ -98,7 +100,7 @@ def _run_actors(ray, stage: Stage, todo: list[Task], ctx: StageContext, record: 
             try:
                 res = ray.get(ref)
             except Exception as e:  # noqa: BLE001
-                res = _died(task, e)
+                res = died(task, e)
             record(res)
             if queue:
                 t = queue.pop(0)

@@ -3,11 +3,14 @@
 Layout (all names from ``video_id`` / ``clip_id``)::
 
     W/config.toml                 the resolved config of the last run
+    W/manifest.csv                the manifest of the last run
     W/ledger.sqlite               per item and stage: status, figures, error (see ledger.py)
-    W/videos/<video_id>/          source media, info.json, probe.json
-    W/clips/<clip_id>/            rectified pairs and their calibration (rectify)
-    W/odometry/<clip_id>.tum      trajectories (odometry)
-    W/shards/*.parquet            training samples (shard)
+    W/outputs/<stage>/<item>.json what a finished item wrote (files, sizes): decides completeness
+    W/videos/<video_id>/          source.media, info.json, download.json, probe.json
+    W/clips/<clip_id>/            rectified pairs and their calibration (``ClipFiles``), filter.json, scores/
+    W/odometry/<clip_id>[.k].tum  trajectories, <clip_id>.quality.csv (odometry)
+    W/samples/<clip_id>.parquet   one clip's rows (shard), packed into
+    W/shards/*.parquet            the training samples
     W/logs/<stage>/<item>.log     tracebacks of failed items
 
 A file either exists complete or not at all: writers go to a temporary name in the same
@@ -119,12 +122,33 @@ def read_json(path: Path) -> Any:
     return json.loads(Path(path).read_text())
 
 
+class ClipFiles:
+    """File names inside ``W/clips/<clip_id>/`` (the folder is written under a temporary name
+    and renamed, so writers join these names to whatever folder they are given)."""
+
+    VIDEOS = {"h264": "rectified.mp4", "ffvhuff": "rectified.avi"}  # rectify.codec -> the pairs' video
+    FRAMES = "frames.json"
+    CALIB = "calib.json"
+    PREVIEW = "preview.png"
+    ANAGLYPH = "anaglyph.png"
+    FILTER = "filter.json"
+    SCORES = "scores"  # scores/<scorer>.json
+
+    @staticmethod
+    def score(clip_dir: Path, scorer: str) -> Path:
+        return Path(clip_dir) / ClipFiles.SCORES / f"{scorer}.json"
+
+
 class Workspace:
-    """Paths of one workspace. Creating it makes the root folder, nothing else."""
+    """Every path of one workspace: stages ask for ``ws.trajectory(clip)``, ``ws.filter_result(clip)``,
+    never spell a name. Creating it makes the root folder, nothing else."""
 
     def __init__(self, root: str | Path):
         self.root = Path(root).expanduser().resolve()
         self.root.mkdir(parents=True, exist_ok=True)
+
+    def relative(self, path: Path) -> str:
+        return Path(path).resolve().relative_to(self.root).as_posix()
 
     # --- fixed files
     @property
@@ -135,6 +159,14 @@ class Workspace:
     def config_path(self) -> Path:
         return self.root / "config.toml"
 
+    @property
+    def manifest_path(self) -> Path:
+        """The manifest of the last command (inspect lists its pending items)."""
+        return self.root / "manifest.csv"
+
+    def filter_calibration_path(self) -> Path:
+        return self.root / "filter_calibration.json"
+
     # --- per video
     def video_dir(self, video_id: str) -> Path:
         return self.root / "videos" / video_id
@@ -143,8 +175,15 @@ class Workspace:
         """The fetched media; the extension is not trusted (probe reads the content)."""
         return self.video_dir(video_id) / "source.media"
 
+    def download_staging(self, video_id: str) -> Path:
+        """yt-dlp's working folder: survives a killed run so that a download resumes."""
+        return self.video_dir(video_id) / "partial"
+
     def info_path(self, video_id: str) -> Path:
         return self.video_dir(video_id) / "info.json"
+
+    def download_record(self, video_id: str) -> Path:
+        return self.video_dir(video_id) / "download.json"
 
     def probe_path(self, video_id: str) -> Path:
         return self.video_dir(video_id) / "probe.json"
@@ -153,14 +192,69 @@ class Workspace:
     def clip_dir(self, clip_id: str) -> Path:
         return self.root / "clips" / clip_id
 
+    def filter_result(self, clip_id: str) -> Path:
+        return self.clip_dir(clip_id) / ClipFiles.FILTER
+
+    def score_path(self, clip_id: str, scorer: str) -> Path:
+        return ClipFiles.score(self.clip_dir(clip_id), scorer)
+
     def odometry_dir(self) -> Path:
         return self.root / "odometry"
+
+    def trajectory(self, clip_id: str, segment: int | None = None) -> Path:
+        """``<clip_id>.tum`` (tracked throughout), or segment k's ``<clip_id>.k.tum``."""
+        return self.odometry_dir() / (f"{clip_id}.tum" if segment is None else f"{clip_id}.{segment}.tum")
+
+    def trajectories(self, clip_id: str) -> list[Path]:
+        """The clip's trajectory files, in segment order."""
+        d = self.odometry_dir()
+        return sorted(d.glob(f"{clip_id}.tum")) + sorted(d.glob(f"{clip_id}.[0-9]*.tum"),
+                                                           key=lambda p: int(p.name.split(".")[-2]))
+
+    def quality_path(self, clip_id: str) -> Path:
+        return self.odometry_dir() / f"{clip_id}.quality.csv"
+
+    def odometry_eval_path(self) -> Path:
+        return self.odometry_dir() / "eval.json"
+
+    def part_path(self, clip_id: str) -> Path:
+        """The clip's rows before packing (shard stage)."""
+        return self.root / "samples" / f"{clip_id}.parquet"
 
     def shards_dir(self) -> Path:
         return self.root / "shards"
 
     def log_path(self, stage: str, item: str) -> Path:
         return self.root / "logs" / stage / f"{item}.log"
+
+    # --- what each finished item wrote (decides completeness; never the ledger's figures)
+    def outputs_path(self, stage: str, item: str) -> Path:
+        return self.root / "outputs" / stage / f"{item}.json"
+
+    def outputs(self, stage: str, item: str) -> dict[str, dict[str, Any]] | None:
+        """The outputs record of a finished item: workspace-relative path -> {bytes[, sha256]}."""
+        p = self.outputs_path(stage, item)
+        try:
+            return read_json(p)["files"]
+        except (FileNotFoundError, json.JSONDecodeError, KeyError):
+            return None
+
+    def outputs_intact(self, stage: str, item: str) -> bool:
+        """Every file the item's outputs record lists exists with its recorded size."""
+        files = self.outputs(stage, item)
+        if files is None:
+            return False
+        for rel, rec in files.items():
+            p = self.root / rel
+            try:
+                if p.stat().st_size != rec["bytes"]:
+                    return False
+            except OSError:
+                return False
+        return True
+
+    def write_outputs(self, stage: str, item: str, files: dict[str, dict[str, Any]]) -> None:
+        atomic_write_json(self.outputs_path(stage, item), {"stage": stage, "item": item, "files": files})
 
     def clean_temporaries(self) -> int:
         """Remove leftovers of killed writers (never trusted, never read). Returns the count."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import time
 
-from stereourban.executor import Filtered, ItemFailed, Outcome, Stage, Task
+from stereourban.stages.base import Filtered, ItemFailed, Outcome, Stage
 from stereourban.workspace import atomic_path
 
 
@@ -13,8 +13,8 @@ def out_path(ws, item):
     return ws.root / "out" / f"{item}.txt"
 
 
-def tasks(sources, ws, ledger):
-    return [Task(s.video_id, s.video_id, "video", {"mode": s.title or "ok"}) for s in sources]
+def args(item, source, ws):
+    return {"mode": source.title or "ok"}
 
 
 def run(task, ctx):
@@ -33,15 +33,11 @@ def run(task, ctx):
                 f.write(b"x" * 100_000)
                 f.flush()
                 time.sleep(0.01)
-        return Outcome(figures={"bytes": 40_000_000})
+        return Outcome(figures={"bytes": 40_000_000}, outputs=[out_path(ctx.workspace, task.item)])
     p = out_path(ctx.workspace, task.item)
     with atomic_path(p) as tmp:
         tmp.write_text(f"{task.item} {time.time()}")
-    return Outcome(figures={"n": 1}, children=[(f"{task.item}-c000", "done", "", {"k": 2})])
+    return Outcome(figures={"n": 1}, children=[(f"{task.item}-c000", "done", "", {"k": 2})], outputs=[p])
 
 
-def complete(task, ws, entry):
-    return entry.status != "done" or out_path(ws, task.item).is_file()
-
-
-STAGE = Stage("echo", "video", tasks, run, complete, help="test stage")
+STAGE = Stage("echo", "video", run, help="test stage", args=args)

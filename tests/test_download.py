@@ -7,7 +7,7 @@ import shutil
 import pytest
 
 from httpserver import MediaServer
-from stereourban.config import PipelineConfig
+from stereourban.pipeline import PipelineConfig
 from stereourban.executor import StageContext, run_stage
 from stereourban.ledger import Ledger
 from stereourban.manifest import Source

@@ -4,7 +4,7 @@ import textwrap
 import time
 
 import stagekit
-from stereourban.config import PipelineConfig
+from stereourban.pipeline import PipelineConfig
 from stereourban.executor import StageContext, run_stage
 from stereourban.ledger import Ledger
 from stereourban.manifest import Source
@@ -72,7 +72,7 @@ def test_kill_9_mid_write_leaves_no_output_and_rerun_completes(tmp_path):
     code = textwrap.dedent(f"""
         import sys; sys.path.insert(0, {str(stagekit.__file__.rsplit('/', 1)[0])!r})
         import stagekit
-        from stereourban.config import PipelineConfig
+        from stereourban.pipeline import PipelineConfig
         from stereourban.executor import StageContext, run_stage
         from stereourban.manifest import Source
         from stereourban.workspace import Workspace
@@ -111,6 +111,7 @@ def test_atomic_path_removes_temporary_on_error(tmp_path):
 
 
 def test_redoing_an_item_invalidates_its_later_stages(tmp_path):
+    from stereourban.pipeline import GRAPH
     from stereourban.stages import download
 
     c = ctx(tmp_path)
@@ -120,7 +121,7 @@ def test_redoing_an_item_invalidates_its_later_stages(tmp_path):
         led.record("probe", "v1", "v1", "video", "done")
     src = tmp_path / "a.mp4"
     src.write_bytes(b"x" * 10)
-    run_stage(download.STAGE, [Source("v0", str(src))], c, progress=False)
+    run_stage(download.STAGE, [Source("v0", str(src))], c, later=GRAPH.downstream("download"), progress=False)
     with Ledger(c.workspace.ledger_path) as led:
         assert led.status("probe", "v0") == "pending" and led.status("rectify", "v0-c000") == "pending"
         assert led.status("probe", "v1") == "done"  # other videos keep theirs

@@ -8,7 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from stereourban.config import PipelineConfig, RectifyConfig
+from stereourban.pipeline import PipelineConfig
+from stereourban.stages.rectify import RectifyConfig
 from stereourban.executor import StageContext, run_stage
 from stereourban.filters import motion
 from stereourban.filters.calibrate import calibrate

@@ -111,7 +111,7 @@ def test_time_rule_draws_targets_as_the_reference_code():
 
 
 def test_distance_rule_labels_arrival_within_r_in_k_steps():
-    rule = ArrivalRule(rule="distance", radius_m=5.0, within=5, target_steps=(1, 50))
+    rule = ArrivalRule(arrival="distance", arrive_radius_m=5.0, arrive_within=5, target_steps=(1, 50))
     future = np.stack([np.zeros(50), np.arange(1, 51) * 1.2], 1)
     for i in range(300):
         k, arrived = draw_target(rule, future, np.random.default_rng(i))

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from stereourban.clips import RectifiedClip
-from stereourban.config import PipelineConfig, RectifyConfig
+from stereourban.pipeline import PipelineConfig
+from stereourban.stages.rectify import RectifyConfig
 from stereourban.executor import StageContext, run_stage
 from stereourban.ledger import Ledger
 from stereourban.manifest import Source
@@ -202,11 +203,10 @@ def test_colmap_fallback_when_stereo_vo_is_told_to_fail(walk, tmp_path):
 
 def test_the_colmap_method_can_be_asked_for_and_a_bad_one_is_refused(tmp_path):
     from stereourban.config import ConfigError
-    from stereourban.stages.odometry import _check
 
     cfg = PipelineConfig()
     cfg.odometry.method = "colmap"
-    _check(cfg)
+    odometry.STAGE.check(cfg)
     cfg.odometry.method = "orb-slam"
     with pytest.raises(ConfigError, match="orb-slam"):
-        _check(cfg)
+        odometry.STAGE.check(cfg)

@@ -16,7 +16,7 @@ import pytest
 ray = pytest.importorskip("ray")
 
 import stagekit  # noqa: E402
-from stereourban.config import PipelineConfig  # noqa: E402
+from stereourban.pipeline import PipelineConfig  # noqa: E402
 from stereourban.executor import StageContext, run_stage  # noqa: E402
 from stereourban.ledger import Ledger  # noqa: E402
 from stereourban.manifest import Source  # noqa: E402

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from stereourban.clips import RectifiedClip
-from stereourban.config import PipelineConfig, RectifyConfig
+from stereourban.pipeline import PipelineConfig
+from stereourban.stages.rectify import RectifyConfig
 from stereourban.executor import StageContext, run_stage
 from stereourban.geometry.camera import Equirect, Pinhole
 from stereourban.geometry.poses import invert_pose, make_pose

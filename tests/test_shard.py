@@ -172,7 +172,7 @@ def test_a_killed_packer_leaves_the_published_shards_alone(walk, monkeypatch, tm
         raise KeyboardInterrupt
 
     monkeypatch.setattr(shardmod.pq, "write_table", dies_halfway)
-    parts = [("walk-c000", "train", shard.part_path(ctx.workspace, "walk-c000"))]
+    parts = [("walk-c000", "train", ctx.workspace.part_path("walk-c000"))]
     with pytest.raises(KeyboardInterrupt):
         shardmod.pack(parts, out, 256, 16, 3, {"sources": []})
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # nothing published changed
@@ -262,7 +262,7 @@ def test_kill_9_during_packing_publishes_nothing_and_the_rerun_packs(walk, tmp_p
     mp4, ctx, df = walk
     out = ctx.workspace.root / "shards"
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    part = shard.part_path(ctx.workspace, "walk-c000")
+    part = ctx.workspace.part_path("walk-c000")
     code = f"""
 import time, pyarrow.parquet as pq
 from pathlib import Path

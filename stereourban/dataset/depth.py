@@ -16,21 +16,27 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..config import setting
+
 
 @dataclass
 class DepthSettings:
-    num_disparities: int = 64  # disparity search range (px, a multiple of 16): the nearest depth is fx * B / this
-    block_size: int = 5
-    uniqueness: int = 10
-    max_m: float = 60.0  # farther is invalid (and 65.535 m is the most a uint16 mm can hold)
-    min_disparity_px: float = 1.0  # smaller disparities are invalid: SGBM's ~0.2 px error is 20 % there
-    width: int = 160  # stored width; the height keeps the aspect
+    """Stereo depth maps (SGBM); ``[shard]`` holds these keys (ShardConfig extends this class)."""
+
+    # disparity search range (px, a multiple of 16): the nearest depth is fx * B / this
+    depth_disparities: int = setting(64, at_least=16, multiple_of=16)
+    depth_block_size: int = setting(5, at_least=1)
+    depth_uniqueness: int = setting(10, at_least=0)
+    depth_max_m: float = setting(60.0, above=0, at_most=65.535)  # farther is invalid (65.535 m: the most a uint16 mm holds)
+    # smaller disparities are invalid: SGBM's ~0.2 px error is 20 % there (about 20 m at 6 cm and fx = 320)
+    depth_min_disparity_px: float = setting(1.0, above=0)
+    depth_width: int = setting(160, at_least=8)  # stored depth width; the height keeps the aspect
 
 
 def _sgbm(s: DepthSettings) -> cv2.StereoSGBM:
-    b = s.block_size
-    return cv2.StereoSGBM_create(minDisparity=0, numDisparities=s.num_disparities, blockSize=b, P1=8 * b * b,
-                                 P2=32 * b * b, disp12MaxDiff=1, uniquenessRatio=s.uniqueness, speckleWindowSize=100,
+    b = s.depth_block_size
+    return cv2.StereoSGBM_create(minDisparity=0, numDisparities=s.depth_disparities, blockSize=b, P1=8 * b * b,
+                                 P2=32 * b * b, disp12MaxDiff=1, uniquenessRatio=s.depth_uniqueness, speckleWindowSize=100,
                                  speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
 
 
@@ -40,7 +46,7 @@ def disparity(left: np.ndarray, right: np.ndarray, s: DepthSettings | None = Non
     if left.ndim == 3:
         left, right = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
     d = _sgbm(s).compute(left, right).astype(np.float32) / 16.0
-    d[:, : s.num_disparities] = -1  # no match can be searched there
+    d[:, : s.depth_disparities] = -1  # no match can be searched there
     return d
 
 
@@ -50,9 +56,9 @@ def stereo_depth(left: np.ndarray, right: np.ndarray, fx: float, baseline_m: flo
     s = s or DepthSettings()
     d = disparity(left, right, s)
     depth = np.zeros_like(d)
-    ok = d >= max(s.min_disparity_px, 1e-3)
+    ok = d >= max(s.depth_min_disparity_px, 1e-3)
     depth[ok] = fx * baseline_m / d[ok]
-    depth[depth > s.max_m] = 0
+    depth[depth > s.depth_max_m] = 0
     return depth
 
 

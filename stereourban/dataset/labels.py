@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from ..config import setting
+
 
 class Trajectory:
     """Camera-to-world poses (N, 4, 4) at increasing timestamps (N,), interpolated in between."""
@@ -110,24 +112,25 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 @dataclass
 class ArrivalRule:
-    """How sub-goals are drawn and labelled (see ``draw_target``)."""
+    """How sub-goals are drawn and labelled (see ``draw_target``); ``[shard]`` holds these keys
+    (ShardConfig extends this class)."""
 
-    rule: str = "time"  # 'time' (the reference code) or 'distance' (the paper's text)
-    arrived_prob: float = 0.3  # time rule: share of arrived samples
-    arrived_steps: tuple[int, int] = (6, 11)  # time rule: an arrived target lies this many steps ahead
-    far_steps: tuple[int, int] = (11, 50)  # time rule: a not-arrived one this many (capped by the data)
-    radius_m: float = 5.0  # distance rule: arrived when a true waypoint of the next ``within`` comes this close
-    within: int = 5
-    target_steps: tuple[int, int] = (1, 50)  # distance rule: the target's step ahead, uniform
+    arrival: str = setting("time", choices=("time", "distance"), what="arrival rule")  # time: the reference code; distance: the paper's text
+    arrived_prob: float = setting(0.3, at_least=0, at_most=1)  # time rule: share of arrived samples
+    arrived_steps: list[int] = setting(factory=lambda: [6, 11], at_least=1, pair=True)  # time rule: an arrived target lies this many steps ahead
+    far_steps: list[int] = setting(factory=lambda: [11, 50], at_least=1, pair=True)  # time rule: a not-arrived one this many (capped by the data)
+    arrive_radius_m: float = setting(5.0, above=0)  # distance rule: arrived when a true waypoint of the next ``arrive_within`` comes this close
+    arrive_within: int = setting(5, at_least=1)
+    target_steps: list[int] = setting(factory=lambda: [1, 50], at_least=1, pair=True)  # distance rule: the target's step ahead, uniform
 
     def min_future_steps(self) -> int:
         """Future label steps a row needs so that every outcome of the draw is possible."""
-        if self.rule == "time":
+        if self.arrival == "time":
             return max(self.arrived_steps[1], self.far_steps[0])
-        return max(self.within, self.target_steps[0])
+        return max(self.arrive_within, self.target_steps[0])
 
     def max_future_steps(self) -> int:
-        return self.far_steps[1] if self.rule == "time" else max(self.target_steps[1], self.within)
+        return self.far_steps[1] if self.arrival == "time" else max(self.target_steps[1], self.arrive_within)
 
 
 def draw_target(rule: ArrivalRule, future: np.ndarray, rng: np.random.Generator) -> tuple[int, bool]:
@@ -137,16 +140,16 @@ def draw_target(rule: ArrivalRule, future: np.ndarray, rng: np.random.Generator)
     paper's text): the target is uniform in ``target_steps`` and 'arrived' when one of the next
     ``within`` true waypoints lies within ``radius_m`` of it."""
     S = len(future)
-    if rule.rule == "time":
+    if rule.arrival == "time":
         if rng.random() < rule.arrived_prob:
             return int(rng.integers(rule.arrived_steps[0], rule.arrived_steps[1] + 1)), True
         return int(rng.integers(rule.far_steps[0], min(rule.far_steps[1], S) + 1)), False
-    if rule.rule == "distance":
+    if rule.arrival == "distance":
         k = int(rng.integers(rule.target_steps[0], min(rule.target_steps[1], S) + 1))
         target = future[k - 1]
-        near = np.linalg.norm(future[: rule.within] - target, axis=1).min()
-        return k, bool(near <= rule.radius_m)
-    raise ValueError(f"unknown arrival rule {rule.rule!r} (time, distance)")
+        near = np.linalg.norm(future[: rule.arrive_within] - target, axis=1).min()
+        return k, bool(near <= rule.arrive_radius_m)
+    raise ValueError(f"unknown arrival rule {rule.arrival!r} (time, distance)")
 
 
 def trajectory_tags(future_xy: np.ndarray, target_xy: np.ndarray, horizon: int, turn_deg: float = 20.0,

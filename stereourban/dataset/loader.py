@@ -52,13 +52,13 @@ class ShardDataset(Dataset):
             raise ValueError(f"reduce must be one of {sorted(_REDUCED)}, got {reduce}")
         self.dir = Path(shards_dir)
         self.record = read_dataset(self.dir)
-        self.files = shard_files(self.dir, split)
+        self.files = shard_files(self.dir, split)  # checks the record's schema version and shapes
         self.reduce, self.want_images, self.want_depth, self.want_tracks = reduce, images, depth, tracks
-        cfg = self.record["config"]
-        self.context, self.horizon = cfg["context"], cfg["horizon"]
+        dims = self.record["schema"]["dims"]  # the shapes come from the record, not the writer's config
+        self.context, self.horizon = dims["N"], dims["H"]
         self.image_size = self.record.get("image_size") or [640, 480]
-        self.has_depth = bool(cfg.get("depth")) and depth
-        self.has_tracks = bool(cfg.get("tracks")) and tracks
+        self.has_depth = dims["D"] > 0 and depth
+        self.has_tracks = dims["P"] > 0 and tracks
         self.index: list[tuple[int, int, int]] = []  # (file, row group, row in group)
         self.groups: list[list[int]] = []  # sample indices per (file, row group), for GroupedSampler
         for fi, f in enumerate(self.files):

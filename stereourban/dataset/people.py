@@ -14,6 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..config import setting
+
 
 class DetectorUnavailable(RuntimeError):
     """The configured detector cannot run here (missing package or weights); the message says why."""
@@ -21,12 +23,17 @@ class DetectorUnavailable(RuntimeError):
 
 @dataclass
 class PeopleSettings:
-    detector: str = "hog"  # hog, torchvision
-    weights: str = ""  # torchvision: local path of a fasterrcnn_resnet50_fpn state dict
-    hit_threshold: float = 0.0  # HOG SVM margin
-    win_stride: int = 4
-    scale: float = 1.05
-    min_score: float = 0.5  # torchvision: detection score
+    """The person detector behind the crowd and proximity tags (``[shard.people]``)."""
+
+    # hog (built into OpenCV), torchvision (needs torchvision and local weights)
+    detector: str = setting("hog", choices=("hog", "torchvision"), what="people.detector")
+    weights: str = ""  # torchvision: a local fasterrcnn_resnet50_fpn state dict; nothing is downloaded
+    hit_threshold: float = 0.0  # HOG SVM margin; higher = fewer, surer detections
+    win_stride: int = setting(4, at_least=1)  # HOG window step, px
+    scale: float = setting(1.05, above=1)  # HOG image pyramid step
+    min_score: float = setting(0.5, at_least=0, at_most=1)  # torchvision detection score
+    crowd_min: int = setting(6, at_least=1)  # 'crowd' from this many people (the reference: more than 5)
+    proximity_area_px: float = setting(40000.0, above=0)  # 'proximity': a box larger than this at 640x360, scaled
 
 
 class HOGPeople:

@@ -9,7 +9,8 @@ the folder as one dataset. Packing writes a whole new folder and swaps it in, so
 half-written dataset: every ``*.parquet`` under ``W/shards`` is complete. Rows are ordered
 by split, clip and time; the same parts and config give byte-identical shards.
 
-Columns: ``SCHEMA`` (CONTRACT.md's columns first, then the documented extras).
+Columns: ``schema.COLUMNS`` (CONTRACT.md's columns first, then the documented extras); the
+record carries the schema with its shapes (``schema.describe``), and readers check it.
 """
 
 from __future__ import annotations
@@ -24,41 +25,16 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..workspace import atomic_dir, atomic_path
+from .schema import (COLUMNS, PART_SCHEMA, SCENARIOS, SCHEMA, SCHEMA_VERSION, check_lengths, check_record, describe,
+                     dims_for, dims_of)
 
-SCHEMA_VERSION = 1
+SHAPED = [c.name for c in COLUMNS if c.part and c.shape and c.shape != ("*",)] + ["clip_id", "timestamp_s"]
+
+__all__ = ["RECORD", "SCENARIOS", "SCHEMA", "SCHEMA_VERSION", "SPLITS", "label_stats", "pack", "read_dataset",
+           "scenario_counts", "shard_files", "split_of", "write_part"]
+
 RECORD = "_dataset.json"
-SCENARIOS = ("turn", "crossing", "detour", "proximity", "crowd", "other")
 SPLITS = ("train", "val", "test")
-
-f32, f64 = pa.float32(), pa.float64()
-CONTRACT_FIELDS = [
-    pa.field("clip_id", pa.string()), pa.field("video_id", pa.string()),
-    pa.field("frame_index", pa.int64()), pa.field("timestamp_s", f64),
-    pa.field("left_jpeg", pa.binary()), pa.field("right_jpeg", pa.binary()),
-    pa.field("intrinsics", pa.list_(f32)), pa.field("baseline_m", f32),
-    pa.field("pose", pa.list_(f64)),
-    pa.field("past_xy", pa.list_(f32)), pa.field("future_xy", pa.list_(f32)), pa.field("target_xy", pa.list_(f32)),
-    pa.field("arrived", pa.bool_()), pa.field("scenarios", pa.list_(pa.string())),
-]
-# extras, documented in the README ("Shard columns")
-EXTRA_FIELDS = [
-    pa.field("split", pa.string()),  # train / val / test, by video
-    pa.field("segment", pa.int32()),  # trajectory segment of the clip (1-based)
-    pa.field("context_frame_index", pa.list_(pa.int64())),  # N context frames, oldest first, the last is this row's
-    pa.field("context_timestamp_s", pa.list_(f64)),
-    pa.field("context_jpeg", pa.list_(pa.binary())),  # the N-1 earlier left views, oldest first
-    pa.field("depth_png", pa.list_(pa.binary())),  # N left-view depth maps, 16-bit PNG, mm, 0 = invalid
-    pa.field("depth_size", pa.list_(pa.int32())),  # width, height of the depth maps
-    pa.field("tracks_xy", pa.list_(f32)),  # N x P x 2 (frame-major), pixels of the stored images
-    pa.field("tracks_vis", pa.list_(pa.bool_())),  # N x P
-    pa.field("target_step", pa.int32()),  # label steps from now to the sub-goal
-    pa.field("people", pa.int32()),  # people detected in the current left view
-    pa.field("people_max_area_px", f32),  # largest person box, px^2 (0 when none)
-    pa.field("crossing_prob", f32),  # the scorer's P(crossing) for this time; NaN without a scorer
-    pa.field("up", pa.list_(f64)),  # the segment's gravity 'up' in its world frame
-]
-PART_SCHEMA = pa.schema([f for f in CONTRACT_FIELDS + EXTRA_FIELDS if f.name != "split"])
-SCHEMA = pa.schema(CONTRACT_FIELDS + EXTRA_FIELDS)
 
 
 def write_part(path: Path, rows: list[dict[str, Any]], compression_level: int = 3) -> str:
@@ -106,16 +82,22 @@ def _write_shard(folder: Path, split: str, pieces: list[pa.Table], row_group_row
 def pack(parts: list[tuple[str, str, Path]], out_dir: Path, target_mb: float, row_group_rows: int,
          compression_level: int, meta: dict[str, Any]) -> dict[str, Any]:
     """Pack (clip_id, split, part path) into sized shards in a new ``out_dir``; returns the
-    dataset record written to ``out_dir/_dataset.json``."""
+    dataset record written to ``out_dir/_dataset.json``, with the schema of the rows' dims
+    (read off the first row; every row is checked against them)."""
     target = target_mb * 1e6
     shards: list[dict[str, Any]] = []
     footers: list[pq.FileMetaData] = []
+    dims: dict[str, int] | None = None
     with atomic_dir(out_dir) as tmp:
         for split in SPLITS:
             pieces: list[pa.Table] = []  # the next shard's rows, as slices of parts
             size = 0.0
             for _, path in sorted((c, p) for c, s, p in parts if s == split):
                 t = pq.read_table(path, schema=PART_SCHEMA)
+                shaped = t.select(SHAPED).to_pylist()
+                if shaped:
+                    dims = dims or dims_of(shaped[0])
+                    check_lengths(shaped, dims)
                 t = t.append_column(pa.field("split", pa.string()), pa.array([split] * t.num_rows, pa.string()))
                 t = t.select(SCHEMA.names).cast(SCHEMA)
                 start = 0
@@ -131,7 +113,7 @@ def pack(parts: list[tuple[str, str, Path]], out_dir: Path, target_mb: float, ro
             if pieces:
                 _write_shard(tmp, split, pieces, row_group_rows, compression_level, shards, footers)
         record = dict(meta, schema_version=SCHEMA_VERSION, shards=shards,
-                      columns={f.name: str(f.type) for f in SCHEMA})
+                      columns={f.name: str(f.type) for f in SCHEMA}, schema=describe(dims or dims_for(0, 0, 0, False)))
         (tmp / RECORD).write_text(json.dumps(record, indent=2, sort_keys=False) + "\n")
         if footers:
             pq.write_metadata(SCHEMA, tmp / "_metadata", metadata_collector=footers)
@@ -146,9 +128,11 @@ def read_dataset(shards_dir: str | Path) -> dict[str, Any]:
 
 
 def shard_files(shards_dir: str | Path, split: str | None = None) -> list[Path]:
-    """The shard files of ``shards_dir`` (of one split), checked against the dataset record."""
+    """The shard files of ``shards_dir`` (of one split), checked against the dataset record and
+    its schema."""
     d = Path(shards_dir)
     rec = read_dataset(d)
+    check_record(rec, str(d))
     files = [d / s["file"] for s in rec["shards"] if split is None or s["split"] == split]
     missing = [str(f) for f in files if not f.is_file()]
     if missing:

@@ -70,7 +70,7 @@ def calibrate(ws: Workspace, labels_path: Path) -> dict[str, Any]:
         by_clip.setdefault(lab["clip_id"], []).append(lab)
     samples: dict[str, list[tuple[float, bool]]] = {"motion": [], "qwen2vl": []}
     for clip_id, labs in by_clip.items():
-        f = ws.clip_dir(clip_id) / "filter.json"
+        f = ws.filter_result(clip_id)
         if not f.is_file():
             raise CalibrationError(f"clip {clip_id} has no filter decisions in {ws.root}: run the filter first")
         for w in read_json(f)["windows"]:

@@ -17,8 +17,18 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..config import setting
 from ..video.image import match_brightness, track_lk
 
+
+@dataclass
+class MotionFilterConfig:
+    """The cheap motion check (``[filter.motion]``). Changing only thresholds re-decides from cache."""
+
+    rate_hz: float = setting(2.0, above=0)  # frame pairs per second; a pair spans 1 / rate_hz seconds
+    min_speed_mps: float = 0.5  # median walking speed of a window
+    min_forward: float = 0.5  # median share of the motion along the view direction
+    min_tracked: float = setting(0.5, at_least=0, at_most=1)  # share of frame pairs that must track
 
 
 @dataclass(frozen=True)

@@ -12,10 +12,13 @@ last position: no text is generated or parsed.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from ..config import setting
 
 QUESTIONS = {
     "walking": ("Is this an egocentric video of a person walking forward toward a destination, "
@@ -25,6 +28,21 @@ QUESTIONS = {
     "crowd": "Are there many people around the person, more than five? Answer Yes or No.",
 }
 DOWNLOAD_HINT = "download it with `huggingface-cli download {model} --local-dir PATH` and set filter.qwen2vl.model = PATH"
+
+
+@dataclass
+class Qwen2VLFilterConfig:
+    """The Qwen2-VL scorer (``[filter.qwen2vl]``); only runs when "qwen2vl" is in filter.scorers."""
+
+    model: str = "Qwen/Qwen2-VL-2B-Instruct"  # hub id (from the local HF cache) or a local folder
+    dtype: str = setting("auto", choices=("auto", "float32", "bfloat16", "float16"), what="dtype")  # auto: bfloat16 on GPU, float32 on CPU
+    device: str = "auto"  # auto, cpu, cuda, cuda:1, ...
+    frames: int = setting(4, at_least=1)  # frames per window, as separate images
+    max_pixels: int = setting(200704, at_least=784)  # per frame, after resizing (256 * 28 * 28)
+    threshold: float = setting(0.5, at_least=0, at_most=1)  # P(yes) to keep a window
+    batch_size: int = setting(4, at_least=1)  # windows per forward pass
+    questions: list[str] = setting(factory=lambda: ["crossing", "crowd"], choices=("crossing", "crowd"),
+                                   what="question")  # scenario questions stored too
 
 
 class ScorerUnavailable(RuntimeError):

@@ -1,7 +1,7 @@
 """The `colmap` odometry method: pycolmap structure from motion on the clip's rectified pairs,
 with the two eyes as a rig of fixed, known relative pose, so the reconstruction is metric.
 
-Frames of the kept spans are taken at ``colmap_rate_hz`` (5 Hz by default: at 2 Hz, frames
+Frames of the kept spans are taken at ``colmap.rate_hz`` (5 Hz by default: at 2 Hz, frames
 inside a turn share too little for SIFT and get mis-registered), both eyes are written as
 PNG, SIFT features are extracted (CPU; SIFT only and no loop detection: other features and
 vocabulary trees would need downloads), matched sequentially with the rig's pairs expanded,
@@ -24,17 +24,20 @@ import cv2
 import numpy as np
 
 from ..clips import RectifiedClip
+from ..config import setting
 from ..geometry.poses import invert_pose
 
 
 @dataclass
 class ColmapSettings:
-    rate_hz: float = 5.0
-    max_features: int = 2048
-    overlap: int = 10  # sequential matching: each frame with the next 10 (and their rig partners)
-    min_inliers: int = 60  # to register a frame (COLMAP's default 30 lets turns mis-register)
-    max_speed_mps: float = 4.0  # faster than this between frames is a mis-registration
-    threads: int = 2
+    """The pycolmap method (``[odometry.colmap]``)."""
+
+    rate_hz: float = setting(5.0, above=0)  # frames per second it reconstructs
+    max_features: int = setting(2048, at_least=64)  # SIFT features per image
+    overlap: int = setting(10, at_least=1)  # sequential matching: each frame with the next 10 (and their rig partners)
+    min_inliers: int = setting(60, at_least=15)  # to register a frame (COLMAP's default 30 lets turns mis-register)
+    max_speed_mps: float = setting(4.0, above=0)  # faster than this between frames is a mis-registration
+    threads: int = setting(2, at_least=1)
 
 
 def _pick(times: np.ndarray, spans: list[list[float]], rate: float) -> list[int]:

@@ -95,3 +95,32 @@ def summary(rows: list[dict]) -> dict[str, float]:
         return {}
     return {k: float(np.mean([r[k] for r in rows if k in r])) for k in
             ("ate_se3_pct_of_length", "scale_error_pct", "ate_se3_rmse_m", "rpe_m_per_m") if any(k in r for r in rows)}
+
+
+def evaluate_workspace(ws, gt_dir: Path) -> dict[str, Any]:
+    """Every done clip's trajectories of workspace ``ws`` against the ground truth in ``gt_dir``
+    (with a plot beside each); the report is also written to ``W/odometry/eval.json``."""
+    from ..ledger import DONE, Ledger
+    from ..workspace import atomic_write_json
+
+    rows, missing = [], []
+    with Ledger(ws.ledger_path) as led:
+        clips = [(e.item, e.video_id) for e in led.entries("odometry") if e.status == DONE]
+    for clip_id, video_id in clips:
+        ref = find_ground_truth(gt_dir, video_id, clip_id)
+        if ref is None:
+            missing.append(clip_id)
+            continue
+        for est in ws.trajectories(clip_id):
+            rows.append(evaluate_tum(est, ref, plot=est.with_suffix(".eval.png")))
+    report = {"trajectories": rows, "mean": summary(rows), "without_ground_truth": missing}
+    atomic_write_json(ws.odometry_eval_path(), report)
+    return report
+
+
+def report_lines(report: dict[str, Any]) -> list[str]:
+    """One line per trajectory, for people."""
+    return [f"{Path(r['estimate']).name}: ATE {100 * r['ate_se3_rmse_m']:.2f} cm = "
+            f"{r['ate_se3_pct_of_length']:.3f}% of {r['path_length_m']:.2f} m (SE3), "
+            f"scale error {r['scale_error_pct']:.3f}%, RPE {100 * r.get('rpe_m_per_m', float('nan')):.2f} cm/m"
+            for r in report["trajectories"]]

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..config import setting
 from ..geometry.poses import invert_pose as _inv
 from ..video.image import match_brightness, track_lk as _lk
 from .ba import bundle_adjust
@@ -27,17 +28,20 @@ from .ba import bundle_adjust
 
 @dataclass
 class VOSettings:
-    features: int = 800  # target number of tracked features
-    grid: tuple[int, int] = (8, 6)  # feature buckets (columns, rows): spread over the image
-    min_disparity_px: float = 1.0  # nearer than f * B / this: farther points carry no depth
-    pnp_reproj_px: float = 1.5
-    min_inliers: int = 30
-    min_inlier_ratio: float = 0.3
-    keyframe_every: int = 3
-    keyframe_min_tracked: int = 250
-    keyframe_max_translation_m: float = 0.4
-    ba_window: int = 6
-    ba: bool = True
+    """The stereo VO's settings; ``[odometry]`` in the pipeline config holds them (OdometryConfig
+    extends this class), so every one of them can be set from TOML."""
+
+    features: int = setting(800, at_least=8)  # target number of tracked features, spread over the grid
+    grid: list[int] = setting(factory=lambda: [8, 6], at_least=1)  # feature buckets (columns, rows)
+    min_disparity_px: float = setting(1.0, above=0)  # stereo points nearer than f * B / this only
+    pnp_reproj_px: float = setting(1.5, above=0)  # RANSAC inlier threshold
+    min_inliers: int = setting(30, at_least=4)  # fewer PnP inliers: tracking lost, the segment ends
+    min_inlier_ratio: float = setting(0.3, at_least=0, at_most=1)
+    keyframe_every: int = setting(3, at_least=1)  # frames between keyframes (at most); each keyframe runs the BA
+    keyframe_min_tracked: int = setting(250, at_least=0)  # or when fewer tracks are left
+    keyframe_max_translation_m: float = setting(0.4, above=0)  # or when the camera moved this far
+    bundle_adjustment: bool = True  # windowed stereo BA of the recent keyframes (odometry/ba.py)
+    ba_window: int = setting(6, at_least=2)  # keyframes in the window (the oldest is held fixed)
 
 
 @dataclass
@@ -204,7 +208,7 @@ class StereoVO:
                  or moved > self.s.keyframe_max_translation_m)
         if is_kf:
             self._add_keyframe(frame, T_cw, left, right)
-            if self.s.ba:
+            if self.s.bundle_adjustment:
                 self._bundle_adjust()
                 self.last_T_cw = self.keyframes[-1].T_cw.copy()
         self.kf_of_frame.append(len(self.keyframes) - 1)

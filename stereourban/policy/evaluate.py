@@ -67,9 +67,9 @@ def predict_on_ray(ckpt: str | Path, shards: Path, split: str, device: str = "au
     """``predict`` on a pool of Ray actors (each loads the checkpoint once); same order and values."""
     from ray.util import ActorPool
 
-    from ..ray_executor import _ray, connect
+    from ..ray_executor import connect, ray_module
 
-    ray = _ray()
+    ray = ray_module()
     connect(address)
     n = len(ShardDataset(shards, split, images=False, depth=False, tracks=False))
     chunks = [list(range(i, min(i + chunk, n))) for i in range(0, n, chunk)]

@@ -21,14 +21,33 @@ import re
 import shutil
 import sys
 import time
+from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
-from ..config import DownloadConfig
-from ..executor import ItemFailed, Outcome, Stage, StageContext, Task
-from ..ledger import Entry, Ledger
+from ..config import setting
+from ..ledger import Entry
 from ..manifest import Source
 from ..workspace import Workspace, atomic_path, atomic_write_json, read_json
+from .base import ItemFailed, Outcome, Stage, StageContext, Task, show, source_args
+
+
+@dataclass
+class DownloadConfig:
+    """yt-dlp options for fetching sources (used as a library, never as a shell command)."""
+
+    max_height: int = setting(2160, at_least=1)  # resolution cap for the video stream
+    audio: bool = False  # video only unless asked: the pipeline never uses sound
+    player_clients: list[str] = field(default_factory=lambda: ["android_vr"])  # YouTube: stereo VR180 formats
+    format: str = ""  # a full yt-dlp format spec overrides the default selection
+    rate_limit: str = ""  # e.g. "5M" (bytes/s); empty = unlimited
+    cookies_file: str = ""
+    proxy: str = ""
+    retries: int = setting(3, at_least=1)  # attempts for transient errors (network, 5xx)
+    backoff_s: float = setting(2.0, at_least=0)  # first retry delay, doubled each time
+    socket_timeout_s: float = setting(30.0, above=0)
+    link_local: bool = True  # hard-link local files when possible, else copy; never move
 
 STEREO_HINTS = re.compile(r"mesh|3d|stereo|\bvr\b|vr180|\d+s\b", re.I)
 PERMANENT = re.compile(
@@ -37,15 +56,9 @@ PERMANENT = re.compile(
     r"no video formats|requested format is not available|sign in to confirm your age|members.only", re.I)
 
 
-def _tasks(sources: list[Source], ws: Workspace, ledger: Ledger) -> list[Task]:
-    return [Task(s.video_id, s.video_id, "video", {"source": s.to_row()}) for s in sources]
-
-
 def _complete(task: Task, ws: Workspace, entry: Entry) -> bool:
-    vid = task.video_id
-    if not (ws.media_path(vid).is_file() and ws.info_path(vid).is_file()):
-        return False
-    rec = ws.video_dir(vid) / "download.json"
+    """Done, and still the manifest's source (the outputs record checks the files)."""
+    rec = ws.download_record(task.video_id)
     if not rec.is_file():
         return False
     done = read_json(rec)
@@ -163,8 +176,7 @@ class _Progress:
 def _fetch_url(src: Source, cfg: DownloadConfig, ws: Workspace, progress: bool) -> dict[str, Any]:
     import yt_dlp
 
-    vdir = ws.video_dir(src.video_id)
-    staging = vdir / "partial"  # survives a killed run so that yt-dlp can resume
+    staging = ws.download_staging(src.video_id)  # survives a killed run so that yt-dlp can resume
     staging.mkdir(parents=True, exist_ok=True)
     delay = cfg.backoff_s
     last = ""
@@ -247,10 +259,13 @@ def run(task: Task, ctx: StageContext) -> Outcome:
         figures["duration_s"] = info["duration"]
     if "how" in got:
         figures["how"] = got["how"]
-    atomic_write_json(ws.video_dir(src.video_id) / "download.json",
+    atomic_write_json(ws.download_record(src.video_id),
                       {"url": src.url, "source_stamp": got.get("source_stamp"), **figures})
-    return Outcome(figures=figures)
+    return Outcome(figures=figures, outputs=[ws.media_path(src.video_id), ws.info_path(src.video_id),
+                                             ws.download_record(src.video_id)])
 
 
-STAGE = Stage("download", "video", _tasks, run, _complete,
-              help="Fetch every manifest row (yt-dlp for URLs; local files hard-linked or copied).")
+STAGE = Stage("download", "video", run, help="Fetch every manifest row (yt-dlp for URLs; local files hard-linked or copied).",
+              outputs="videos/<video_id>/source.media, info.json, download.json", args=source_args,
+              complete=_complete, settings=DownloadConfig,
+              summary=partial(show, ("bytes", "duration_s", "how")))

@@ -16,21 +16,35 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ..clips import RectifiedClip
-from ..config import ConfigError, PipelineConfig
-from ..executor import Filtered, Outcome, Stage, StageContext, Task
+from ..config import ConfigError, setting
 from ..filters import motion
-from ..ledger import DONE, Entry, Ledger
+from ..filters.motion import MotionFilterConfig
+from ..filters.qwen2vl import Qwen2VLFilterConfig
 from ..manifest import Source
-from ..workspace import Workspace, atomic_write_json, read_json
+from ..workspace import ClipFiles, Workspace, atomic_write_json, read_json
+from .base import Filtered, Outcome, Stage, StageContext, StageOption, Task
 
 SCORERS = ("motion", "qwen2vl")
 QWEN_PROMPT_VERSION = 1
+
+
+@dataclass
+class FilterConfig:
+    """Which clip windows are egocentric forward walking; the kept spans go on to odometry."""
+
+    window_s: float = setting(10.0, above=0)  # decision windows; a remainder under half a window joins the last one
+    # the cascade, in order: motion, qwen2vl
+    scorers: list[str] = setting(factory=lambda: ["motion"], choices=SCORERS, what="scorer(s)")
+    min_span_s: float = setting(10.0, at_least=0)  # kept spans shorter than this are dropped (the label horizon is 10 s)
+    motion: MotionFilterConfig = field(default_factory=MotionFilterConfig)
+    qwen2vl: Qwen2VLFilterConfig = field(default_factory=Qwen2VLFilterConfig)
 
 
 def plan_windows(start: float, end: float, window_s: float) -> list[tuple[float, float]]:
@@ -57,32 +71,19 @@ def merge_spans(windows: list[dict], min_span_s: float) -> tuple[list[list[float
     return kept, [s for s in spans if s not in kept]
 
 
-def _tasks(sources: list[Source], ws: Workspace, ledger: Ledger) -> list[Task]:
-    wanted = {s.video_id: s for s in sources}
-    out = []
-    for e in ledger.entries("rectify"):
-        if e.kind == "clip" and e.status == DONE and e.video_id in wanted:
-            info = ws.info_path(e.video_id)
-            meta = read_json(info) if info.is_file() else {}
-            src = wanted[e.video_id]
-            out.append(Task(e.item, e.video_id, "clip", {
-                "title": src.title or meta.get("title", ""),
-                "caption": src.caption or (meta.get("description") or "").strip()[:500]}))
-    return out
+def _args(item: str, source: Source, ws: Workspace) -> dict[str, Any]:
+    """The title and caption the scorer reads: the manifest's, else the downloaded metadata's."""
+    info = ws.info_path(source.video_id)
+    meta = read_json(info) if info.is_file() else {}
+    return {"title": source.title or meta.get("title", ""),
+            "caption": source.caption or (meta.get("description") or "").strip()[:500]}
 
 
-def _complete(task: Task, ws: Workspace, entry: Entry) -> bool:
-    return (ws.clip_dir(task.item) / "filter.json").is_file()
-
-
-def _uses_model(cfg: PipelineConfig) -> bool:
+def _uses_model(cfg) -> bool:
     return "qwen2vl" in cfg.filter.scorers
 
 
-def _check(cfg: PipelineConfig) -> None:
-    unknown = [s for s in cfg.filter.scorers if s not in SCORERS]
-    if unknown:
-        raise ConfigError(f"filter.scorers: unknown scorer(s) {', '.join(unknown)} (choose from {', '.join(SCORERS)})")
+def _environment(cfg) -> None:
     if "qwen2vl" in cfg.filter.scorers:
         from ..filters.qwen2vl import ScorerUnavailable, check_available
 
@@ -130,12 +131,11 @@ def score_clip(clip: RectifiedClip, cfg, title: str, caption: str, windows: list
     cal = clip.calib
     fx, fy, cx, cy = cal["K"]
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-    scores_dir = clip.root / "scores"
     recs = [{"start_s": a, "end_s": b, "keep": True, "reason": "", "scores": {}} for a, b in windows]
 
     # what has to be decoded: motion pairs (if not cached) and qwen frames (decided after motion)
     mkey = {"rate_hz": cfg.motion.rate_hz, "version": 1}
-    mcache = _cache(scores_dir / "motion.json", mkey) if "motion" in cfg.scorers else None
+    mcache = _cache(ClipFiles.score(clip.root, "motion"), mkey) if "motion" in cfg.scorers else None
     pair_idx: list[tuple[int, int]] = []
     if "motion" in cfg.scorers and mcache is None:
         step = 1.0 / cfg.motion.rate_hz
@@ -148,7 +148,7 @@ def score_clip(clip: RectifiedClip, cfg, title: str, caption: str, windows: list
     q = cfg.qwen2vl
     qkey = {"model": q.model, "frames": q.frames, "max_pixels": q.max_pixels, "prompt": QWEN_PROMPT_VERSION,
             "questions": ["walking", *q.questions], "title": title, "caption": caption}
-    qcache = (_cache(scores_dir / "qwen2vl.json", qkey) or {"key": qkey, "windows": {}}) if "qwen2vl" in cfg.scorers else None
+    qcache = (_cache(ClipFiles.score(clip.root, "qwen2vl"), qkey) or {"key": qkey, "windows": {}}) if "qwen2vl" in cfg.scorers else None
 
     # the frames the VLM would need for every window it has no cached score for: which of them it
     # scores depends on the motion decisions below, but decoding them now keeps it to one pass
@@ -167,7 +167,7 @@ def score_clip(clip: RectifiedClip, cfg, title: str, caption: str, windows: list
             pairs = [motion.pair_motion(gray[a][0], gray[a][1], gray[b][0], K, cal["baseline_m"],
                                         float(times[b] - times[a]), float(times[a])) for a, b in pair_idx]
             mcache = {"key": mkey, "pairs": [p.__dict__ for p in pairs]}
-            atomic_write_json(scores_dir / "motion.json", mcache)
+            atomic_write_json(ClipFiles.score(clip.root, "motion"), mcache)
         pairs = [motion.PairMotion(**p) for p in mcache["pairs"]]
 
     for name in cfg.scorers:
@@ -188,7 +188,7 @@ def score_clip(clip: RectifiedClip, cfg, title: str, caption: str, windows: list
                 answers = {qn: scorer.score(batch, qn, q.batch_size) for qn in ["walking", *q.questions]}
                 for k, r in enumerate(todo):
                     qcache["windows"][f"{r['start_s']}-{r['end_s']}"] = {qn: round(v[k], 6) for qn, v in answers.items()}
-                atomic_write_json(scores_dir / "qwen2vl.json", qcache)
+                atomic_write_json(ClipFiles.score(clip.root, "qwen2vl"), qcache)
             for r in recs:
                 got = qcache["windows"].get(f"{r['start_s']}-{r['end_s']}")
                 if got is None:
@@ -219,14 +219,40 @@ def run(task: Task, ctx: StageContext) -> Outcome:
         figures["speed_mps"] = round(float(np.median([v for v in speeds if v is not None])), 3)
     decision = {"clip_id": task.item, "windows": recs, "spans": spans, "short_spans_dropped": short,
                 "config": json.loads(json.dumps(cfg, default=lambda o: o.__dict__))}
-    atomic_write_json(clip.root / "filter.json", decision)
+    out = ctx.workspace.filter_result(task.item)
+    atomic_write_json(out, decision)
     if not spans:
         refused = [r["reason"] for r in recs if not r["keep"]]
         why = refused[0] if refused else f"kept windows form no span of {cfg.min_span_s:g} s"
         raise Filtered(f"no walking span kept ({figures['windows_kept']}/{len(recs)} windows): {why}", figures)
-    return Outcome(figures=figures)
+    scores = [ClipFiles.score(clip.root, n) for n in cfg.scorers if ClipFiles.score(clip.root, n).is_file()]
+    return Outcome(figures=figures, outputs=[out, *scores])
 
 
-STAGE = Stage("filter", "clip", _tasks, run, _complete,
+def summary(f: dict) -> list[str]:
+    parts = []
+    if "windows" in f and "windows_kept" in f:
+        parts.append(f"kept={f['windows_kept']}/{f['windows']}win {f.get('kept_s', 0):g}s")
+    if "speed_mps" in f:
+        parts.append(f"speed={f['speed_mps']:.2f}m/s")
+    return parts
+
+
+def _calibrate(ws: Workspace, labels: Path | None) -> None:
+    """``--calibrate labels.csv``: precision/recall per threshold against hand labels."""
+    if labels is None:
+        return
+    from ..filters.calibrate import calibrate, print_calibration
+
+    report = calibrate(ws, labels)  # CalibrationError (a ValueError) names the bad line
+    atomic_write_json(ws.filter_calibration_path(), report)
+    print_calibration(report)
+
+
+CALIBRATE = StageOption("--calibrate", "labels.csv (clip_id,start_s,end_s,walking): print precision/recall "
+                        "per threshold", Path, after=_calibrate)
+
+STAGE = Stage("filter", "clip", run, upstream="rectify", args=_args, settings=FilterConfig, summary=summary,
+              outputs="clips/<clip_id>/filter.json, scores/<scorer>.json",
               help="Keep the windows of egocentric forward walking (motion check, optional Qwen2-VL scorer).",
-              check=_check, model_backed=_uses_model)
+              environment=_environment, model_backed=_uses_model, options=(CALIBRATE,))

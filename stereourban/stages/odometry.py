@@ -20,57 +20,43 @@ from __future__ import annotations
 import csv
 import io
 import time
+from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
 from ..clips import RectifiedClip
-from ..config import ConfigError, PipelineConfig
-from ..executor import Filtered, Outcome, Stage, StageContext, Task
+from ..config import setting
+from ..filters.decision import FilterDecision
 from ..geometry.poses import write_tum
-from ..ledger import DONE, Entry, Ledger
-from ..manifest import Source
+from ..odometry.colmap_sfm import ColmapSettings
 from ..odometry.stereo_vo import StereoVO, VOSettings
-from ..workspace import Workspace, atomic_write_text, read_json
+from ..workspace import atomic_write_text
+from .base import Filtered, Outcome, Stage, StageContext, Task, show
 
 METHODS = ("stereo-vo", "colmap")
 
 
-def tum_paths(ws: Workspace, clip_id: str) -> list:
-    d = ws.odometry_dir()
-    return sorted(d.glob(f"{clip_id}.tum")) + sorted(d.glob(f"{clip_id}.[0-9]*.tum"),
-                                                       key=lambda p: int(p.name.split(".")[-2]))
+@dataclass
+class OdometryConfig(VOSettings):
+    """Metric trajectories of the kept spans: the stage's own settings, and (inherited) the stereo
+    VO's, all in ``[odometry]``; the pycolmap method's in ``[odometry.colmap]``."""
+
+    # stereo-vo (OpenCV) or colmap (pycolmap SfM with the stereo rig)
+    method: str = setting("stereo-vo", choices=METHODS, what="odometry method")
+    # when stereo-vo keeps no segment of a clip: colmap, or none
+    fallback: str = setting("colmap", choices=("colmap", "none"), what="fallback")
+    min_segment_s: float = setting(10.0, at_least=0)  # shorter tracked segments are dropped (the label horizon)
+    black_max_mean: float = 8.0  # a left view darker than this (mean, 8-bit) is no data: the segment ends
+    frozen_max_diff: float = 0.3  # mean |difference| to the previous frame below this: frozen video, ends
+    colmap: ColmapSettings = field(default_factory=ColmapSettings)
 
 
-def _tasks(sources: list[Source], ws: Workspace, ledger: Ledger) -> list[Task]:
-    wanted = {s.video_id for s in sources}
-    return [Task(e.item, e.video_id, "clip") for e in ledger.entries("filter")
-            if e.kind == "clip" and e.status == DONE and e.video_id in wanted]
-
-
-def _complete(task: Task, ws: Workspace, entry: Entry) -> bool:
-    return entry.status != DONE or len(tum_paths(ws, task.item)) == entry.figures.get("segments")  # >= 1 when done
-
-
-def _check(cfg: PipelineConfig) -> None:
-    if cfg.odometry.method not in METHODS:
-        raise ConfigError(f"odometry.method {cfg.odometry.method!r} is not available (choose from {', '.join(METHODS)})")
-    if cfg.odometry.fallback not in ("colmap", "none"):
-        raise ConfigError(f"odometry.fallback must be 'colmap' or 'none', got {cfg.odometry.fallback!r}")
-
-
-def vo_settings(cfg) -> VOSettings:
-    return VOSettings(features=cfg.features, min_disparity_px=cfg.min_disparity_px, pnp_reproj_px=cfg.pnp_reproj_px,
-                      min_inliers=cfg.min_inliers, min_inlier_ratio=cfg.min_inlier_ratio,
-                      keyframe_every=cfg.keyframe_every, keyframe_min_tracked=cfg.keyframe_min_tracked,
-                      ba=cfg.bundle_adjustment, ba_window=cfg.ba_window)
-
-
-def track_clip(clip: RectifiedClip, spans: list[list[float]], cfg) -> tuple[list[dict], list[dict]]:
+def track_clip(clip: RectifiedClip, spans: list[list[float]], cfg: OdometryConfig) -> tuple[list[dict], list[dict]]:
     """Segments (timestamps, poses, end reason) and per-frame quality rows for the kept spans."""
     cal = clip.calib
     fx, fy, cx, cy = cal["K"]
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-    settings = vo_settings(cfg)
     segments: list[dict] = []
     quality: list[dict] = []
     vo, times, prev = None, [], None
@@ -103,7 +89,7 @@ def track_clip(clip: RectifiedClip, spans: list[list[float]], cfg) -> tuple[list
                             "reproj_px": float("nan"), "keyframe": 0, "event": why})
             continue
         if vo is None:
-            vo = StereoVO(K, cal["baseline_m"], settings)
+            vo = StereoVO(K, cal["baseline_m"], cfg)
         res = vo.process(left, right)
         if not res.ok:
             close(f"{res.reason} at {t:.2f} s")
@@ -126,11 +112,11 @@ def _describe(segments: list[dict]) -> list[str]:
     return [f"{s['t'][0]:.2f}-{s['t'][-1]:.2f} s ({s['end']})" for s in segments]
 
 
-def colmap_clip(clip: RectifiedClip, spans: list[list[float]], cfg, work) -> tuple[list[dict], list[dict], dict]:
+def colmap_clip(clip: RectifiedClip, spans: list[list[float]], cfg: OdometryConfig, work) -> tuple[list[dict], list[dict], dict]:
     """The pycolmap method: segments, quality rows (one per reconstructed frame), figures."""
-    from ..odometry.colmap_sfm import ColmapSettings, reconstruct
+    from ..odometry.colmap_sfm import reconstruct
 
-    segments, figs = reconstruct(clip, spans, ColmapSettings(cfg.colmap_rate_hz, cfg.colmap_max_features), work)
+    segments, figs = reconstruct(clip, spans, cfg.colmap, work)
     quality = [{"timestamp_s": float(t), "segment": k, "tracked": 0, "inliers": 0, "inlier_ratio": 0.0,
                 "reproj_px": figs.get("reprojection_px", float("nan")), "keyframe": 1, "event": "colmap"}
                for k, s in enumerate(segments, start=1) for t in s["t"]]
@@ -140,7 +126,7 @@ def colmap_clip(clip: RectifiedClip, spans: list[list[float]], cfg, work) -> tup
 def run(task: Task, ctx: StageContext) -> Outcome:
     ws, cfg = ctx.workspace, ctx.config.odometry
     clip = RectifiedClip(ws.clip_dir(task.item))
-    spans = read_json(clip.root / "filter.json")["spans"]
+    spans = FilterDecision.load(ws.filter_result(task.item)).spans
     d = ws.odometry_dir()
     d.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -156,19 +142,19 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     seconds = time.perf_counter() - t0
     kept = [s for s in segments if _long_enough(s, cfg)]
     dropped = _describe([s for s in segments if not _long_enough(s, cfg)])
-    old = set(tum_paths(ws, task.item))
-    names = [f"{task.item}.tum"] if len(kept) == 1 and len(segments) == 1 else \
-        [f"{task.item}.{i + 1}.tum" for i in range(len(kept))]
-    for name, seg in zip(names, kept):
-        write_tum(d / name, seg["t"], seg["poses"])
-    for p in old - {d / n for n in names}:
+    old = set(ws.trajectories(task.item))
+    paths = [ws.trajectory(task.item)] if len(kept) == 1 and len(segments) == 1 else \
+        [ws.trajectory(task.item, i + 1) for i in range(len(kept))]
+    for path, seg in zip(paths, kept):
+        write_tum(path, seg["t"], seg["poses"])
+    for p in old - set(paths):
         p.unlink()  # stale segments of an earlier run
     buf = io.StringIO()
     cols = ["timestamp_s", "segment", "tracked", "inliers", "inlier_ratio", "reproj_px", "keyframe", "event"]
     w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
     w.writeheader()
     w.writerows(quality)
-    atomic_write_text(d / f"{task.item}.quality.csv", buf.getvalue())
+    atomic_write_text(ws.quality_path(task.item), buf.getvalue())
     lengths = [float(np.linalg.norm(np.diff(s["poses"][:, :3, 3], axis=0), axis=1).sum()) for s in kept]
     ok_rows = [q for q in quality if q["segment"]]
     figures = {"method": method, **extra,
@@ -180,9 +166,10 @@ def run(task: Task, ctx: StageContext) -> Outcome:
         tried = f"{extra['fallback_from']}; colmap fallback: " if "fallback_from" in extra else ""
         raise Filtered(f"no tracked segment of {cfg.min_segment_s:g} s: {tried}" + ("; ".join(dropped) or "nothing tracked"),
                        figures)
-    return Outcome(figures=figures)
+    return Outcome(figures=figures, outputs=[*paths, ws.quality_path(task.item)])
 
 
-STAGE = Stage("odometry", "clip", _tasks, run, _complete,
+STAGE = Stage("odometry", "clip", run, upstream="filter", settings=OdometryConfig,
+              outputs="odometry/<clip_id>[.k].tum, <clip_id>.quality.csv",
               help="Metric trajectories of the kept spans by stereo visual odometry, pycolmap as the fallback (TUM files).",
-              check=_check)
+              summary=partial(show, ("segments", "length_m")))

@@ -7,21 +7,29 @@ corrupt) as ``failed``. Neither goes on to later stages.
 
 from __future__ import annotations
 
-from ..executor import Filtered, ItemFailed, Outcome, Stage, StageContext, Task
-from ..ledger import DONE, Entry, Ledger
+from dataclasses import dataclass
+from functools import partial
+from typing import Any
+
+from ..config import setting
 from ..manifest import Source
 from ..video.probe import Broken, Refused, probe, summarise
 from ..workspace import Workspace, atomic_write_json
+from .base import Filtered, ItemFailed, Outcome, Stage, StageContext, Task, show
 
 
-def _tasks(sources: list[Source], ws: Workspace, ledger: Ledger) -> list[Task]:
-    return [Task(s.video_id, s.video_id, "video", {"layout": s.layout or ""})
-            for s in sources if ledger.status("download", s.video_id) == DONE]
+@dataclass
+class ProbeConfig:
+    """Layout detection and the stereo content check (video/probe.py)."""
+
+    check_frames: int = setting(4, at_least=1)  # frames sampled across the file for the content check
+    min_eye_px: int = setting(256, at_least=16)  # smaller eyes are refused
+    mono_max_parallax: float = 1.2  # |L-R| relative to the image's 1-px texture; below: one picture twice
+    min_match_ratio: float = setting(0.15, at_least=0, at_most=1)  # left features matched in the right half with a stereo-like shift
 
 
-def _complete(task: Task, ws: Workspace, entry: Entry) -> bool:
-    # a refusal has no probe.json: it is final until --force or a new download
-    return entry.status != DONE or ws.probe_path(task.video_id).is_file()
+def _args(item: str, source: Source, ws: Workspace) -> dict[str, Any]:
+    return {"layout": source.layout or ""}
 
 
 def run(task: Task, ctx: StageContext) -> Outcome:
@@ -34,9 +42,12 @@ def run(task: Task, ctx: StageContext) -> Outcome:
         raise Filtered(f"refused: {e}") from None
     except Broken as e:
         raise ItemFailed(f"{path}: {e}") from None
-    atomic_write_json(ctx.workspace.probe_path(task.video_id), result.to_dict())
-    return Outcome(figures=summarise(result))
+    out = ctx.workspace.probe_path(task.video_id)
+    atomic_write_json(out, result.to_dict())
+    return Outcome(figures=summarise(result), outputs=[out])
 
 
-STAGE = Stage("probe", "video", _tasks, run, _complete,
-              help="Read each file's VR180 layout and projection from its metadata, and check the content agrees.")
+STAGE = Stage("probe", "video", run, upstream="download", outputs="videos/<video_id>/probe.json",
+              help="Read each file's VR180 layout and projection from its metadata, and check the content agrees.",
+              args=_args, settings=ProbeConfig,
+              summary=partial(show, ("layout", "eye", "fov_deg", "fps", "duration_s", "stereo_match_ratio")))

@@ -28,19 +28,43 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..clips import VIDEO_NAMES, RectifiedClip
-from ..config import ConfigError, PipelineConfig
-from ..executor import Filtered, ItemFailed, Outcome, Stage, StageContext, Task
+from ..config import setting
 from ..geometry.camera import Equirect, Pinhole
 from ..geometry.rectify import (build_map, equirect_rays_at, estimate_misalignment, match_eyes,
                                 required_fov_deg, vertical_residual)
-from ..ledger import DONE, FAILED, Entry, Ledger
+from ..ledger import DONE, FAILED
 from ..manifest import Source
+from ..video.decode import UndecodableData, as_yuv420p, frames_reporting_errors, gray_eyes, plane, spread_keyframes
 from ..video.probe import eye_rects
-from ..workspace import Workspace, atomic_dir, atomic_write_json, read_json
+from ..workspace import ClipFiles, atomic_dir, atomic_write_json, read_json
+from .base import Filtered, ItemFailed, Outcome, Stage, StageContext, StageOption, Task, show, source_args
 
 DEFAULT_BASELINE_M = 0.063
 ESTIMATE_PX = 1024  # eyes are matched at most this large for the misalignment fit
+
+
+@dataclass
+class RectifyConfig:
+    """Clips and rectified pinhole views."""
+
+    clip_s: float = setting(60.0, above=0)  # clip length
+    min_clip_s: float = setting(10.0, above=0)  # a shorter remainder joins the previous clip; a shorter video is dropped
+    rate_hz: float = setting(10.0, above=0)  # frames sampled per second for odometry (source frames nearest these times)
+    width: int = setting(640, at_least=16)
+    height: int = setting(480, at_least=16)
+    hfov_deg: float = setting(90.0, above=0, at_most=170)  # horizontal field of view of the pinhole views; square pixels, centred
+    # rectified pairs: h264 (x264, rectified.mp4) or ffvhuff (lossless, fastest, rectified.avi)
+    codec: str = setting("h264", choices=tuple(ClipFiles.VIDEOS), what="codec")
+    crf: int = setting(12, at_least=0, at_most=51)  # h264 only: x264 quality (lower = better; 12 is near-lossless luma: PSNR ~50 dB)
+    preset: str = "ultrafast"  # h264 only: x264 preset (encoding must not slow the stage below the decode floor)
+    estimate_misalignment: bool = True  # fit the right lens's rotation per clip (else assume none)
+    estimate_frames: int = setting(8, at_least=1)  # at most this many keyframes feed the fit (2 already give ~0.005 deg)
+    estimate_points: int = setting(600, at_least=8)  # features matched per estimation frame
+    min_estimate_frames: int = setting(6, at_least=1)  # seek-decode more frames when the clip has fewer keyframes
+    residual_frames: int = setting(10, at_least=1)  # rectified pairs checked for residual vertical disparity
+    max_residual_dy_px: float = setting(1.0, above=0)  # p90 of |dy| above this fails the clip
+    max_missing_frac: float = setting(0.1, at_least=0, at_most=1)  # more sampled frames missing than this fails the clip
+    preview: bool = False  # write preview.png (epipolar lines) and anaglyph.png per clip
 
 
 @dataclass(frozen=True)
@@ -74,119 +98,25 @@ def plan_clips(video_id: str, duration_s: float, fps: float, clip_s: float, min_
     return plans, notes
 
 
-def _tasks(sources: list[Source], ws: Workspace, ledger: Ledger) -> list[Task]:
-    return [Task(s.video_id, s.video_id, "video", {"source": s.to_row()})
-            for s in sources if ledger.status("probe", s.video_id) == DONE]
-
-
-def _complete(task: Task, ws: Workspace, entry: Entry) -> bool:
-    if entry.status != DONE:
-        return True
-    return all(RectifiedClip(ws.clip_dir(c)).exists() for c in entry.figures.get("clips_done", []))
-
-
-def _plane(frame, i: int) -> np.ndarray:
-    """Zero-copy view of plane i of a decoded frame (its rows may be padded)."""
-    p = frame.planes[i]
-    return np.frombuffer(p, np.uint8).reshape(p.height, p.line_size)[:, : p.width]
-
-
-def _yuv(frame):
-    if frame.format.name not in ("yuv420p", "yuvj420p"):
-        frame = frame.reformat(format="yuv420p")  # 10-bit, 4:2:2 or 4:4:4 sources
-    return frame
-
-
-def _gray_eyes(frame, rects) -> tuple[np.ndarray, np.ndarray]:
-    y = _plane(_yuv(frame), 0)
-    (lx, ly, lw, lh), (rx, ry, rw, rh) = rects
-    return np.ascontiguousarray(y[ly:ly + lh, lx:lx + lw]), np.ascontiguousarray(y[ry:ry + rh, rx:rx + rw])
-
-
-def _estimation_frames(path: str, start_s: float, end_s: float, want: int, minimum: int):
-    """Up to ``want`` keyframes spread over the clip, each decoded alone (a demux pass finds them,
-    so no other frame is decoded), topped up by seek-decoded frames when there are too few.
-    A generator: the caller matches one frame while the next decodes."""
-    import av
-
-    with av.open(path) as c:
-        s = c.streams.video[0]
-        c.seek(int(start_s / s.time_base), stream=s, backward=True)
-        keys = []
-        for pkt in c.demux(s):
-            if pkt.pts is None:
-                continue
-            t = float(pkt.pts * s.time_base)
-            if t >= end_s:
-                break
-            if pkt.is_keyframe and t >= start_s - 1e-6:
-                keys.append(t)
-    if len(keys) > want:
-        keys = [keys[int(i)] for i in np.linspace(0, len(keys) - 1, want)]
-    times = list(keys)
-    if len(times) < minimum:
-        times += [t for t in np.linspace(start_s, end_s, minimum + 2)[1:-1] if min((abs(t - k) for k in keys), default=1) > 0.05]
-    have = set()
-    with av.open(path) as c:
-        s = c.streams.video[0]
-        for t in sorted(times):
-            c.seek(int(t / s.time_base), stream=s, backward=True)
-            try:
-                for f in c.decode(s):
-                    if f.time is not None and f.time >= t - 1e-3:
-                        if round(f.time, 3) not in have:
-                            have.add(round(f.time, 3))
-                            yield f
-                        break
-            except av.error.FFmpegError:
-                continue  # an undecodable stretch: the fit uses the other frames; the pass reports it
-
-
-def _decoded(c, s):
-    """The stream's frames from where ``c`` was sought to, packet by packet, so that a decode
-    error names where the undecodable data is: near the packet being sent when it surfaced
-    (frame threads and B-frame reordering report it a few frames late), after the last frame
-    decoded."""
-    import av
-
-    last = None
-    for pkt in c.demux(s):
-        try:
-            frames = s.decode(pkt)
-        except av.error.FFmpegError as e:
-            at = f"{float(pkt.pts * s.time_base):.2f} s" if pkt.pts is not None else "an unknown time"
-            before = f"the last frame decoded before it is at {last:.2f} s" if last is not None else "no frame decoded before it"
-            raise ItemFailed(f"undecodable data near {at} ({e.strerror or e}); {before}") from None
-        for f in frames:
-            if f.time is not None:
-                last = f.time
-            yield f
-
-
 def _preview(clip_dir, left: np.ndarray, right: np.ndarray) -> None:
     pair = np.concatenate([left, right], axis=1).copy()
     for y in range(20, pair.shape[0], 40):
         cv2.line(pair, (0, y), (pair.shape[1] - 1, y), (0, 255, 0), 1)
-    cv2.imwrite(str(clip_dir / "preview.png"), cv2.cvtColor(pair, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(clip_dir / ClipFiles.PREVIEW), cv2.cvtColor(pair, cv2.COLOR_RGB2BGR))
     gl, gr = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (left, right))
     anaglyph = np.stack([gl, gr, gr], axis=-1)  # red = left, cyan = right
-    cv2.imwrite(str(clip_dir / "anaglyph.png"), cv2.cvtColor(anaglyph, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(clip_dir / ClipFiles.ANAGLYPH), cv2.cvtColor(anaglyph, cv2.COLOR_RGB2BGR))
 
 
 def clip_writer(out_dir, cfg, width: int, height: int):
     """The encoder of ``rectify.codec`` (one thread: the decoder keeps the cores busy)."""
     from ..video.io import H264Writer, VideoWriter
 
-    name = Path(out_dir) / VIDEO_NAMES[cfg.codec]
+    name = Path(out_dir) / ClipFiles.VIDEOS[cfg.codec]
     if cfg.codec == "h264":
         return H264Writer(name, width, height, cfg.rate_hz, crf=cfg.crf, preset=cfg.preset, threads=1)
     # plane prediction: the smallest files of ffvhuff's modes here and the fastest decode
     return VideoWriter(name, width, height, cfg.rate_hz, "ffvhuff", {"pred": "plane", "threads": "1"}, "avi")
-
-
-def _check(cfg: PipelineConfig) -> None:
-    if cfg.rectify.codec not in VIDEO_NAMES:
-        raise ConfigError(f"rectify.codec: unknown codec {cfg.rectify.codec!r} (choose from {', '.join(VIDEO_NAMES)})")
 
 
 def _estimate(media: str, plan: ClipPlan, cfg, eye: Equirect, rects) -> tuple[np.ndarray, dict]:
@@ -198,7 +128,7 @@ def _estimate(media: str, plan: ClipPlan, cfg, eye: Equirect, rects) -> tuple[np
     small = Equirect(int(round(eye.width * scale)), int(round(eye.height * scale)), eye.hfov_deg, eye.vfov_deg)
 
     def rays(f) -> tuple[np.ndarray, np.ndarray]:
-        gl, gr = _gray_eyes(f, rects)
+        gl, gr = gray_eyes(f, rects)
         if scale < 1.0:
             gl, gr = (cv2.resize(g, (small.width, small.height), interpolation=cv2.INTER_AREA) for g in (gl, gr))
         pl, pr = match_eyes(gl, gr, max_points=cfg.estimate_points)
@@ -206,7 +136,7 @@ def _estimate(media: str, plan: ClipPlan, cfg, eye: Equirect, rects) -> tuple[np
 
     # frames match on two threads (OpenCV releases the GIL) while the next one decodes
     with ThreadPoolExecutor(2) as pool:
-        found = [pool.submit(rays, f) for f in _estimation_frames(
+        found = [pool.submit(rays, f) for f in spread_keyframes(
             media, plan.start_s, plan.end_s, cfg.estimate_frames, cfg.min_estimate_frames)]
         found = [x.result() for x in found]
     if not found:
@@ -262,8 +192,8 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
     def pair(item) -> None:
         nonlocal first_pair
         frame, idx = item
-        f = _yuv(frame)
-        y, u, v = _plane(f, 0), _plane(f, 1), _plane(f, 2)
+        f = as_yuv420p(frame)
+        y, u, v = plane(f, 0), plane(f, 1), plane(f, 2)
         luma.apply(y, yq)
         chroma.apply(u, uq)
         chroma.apply(v, vq)
@@ -283,7 +213,7 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
             s = c.streams.video[0]
             s.thread_type = "AUTO"
             c.seek(int(plan.start_s / s.time_base), stream=s, backward=True)
-            for frame in _decoded(c, s):
+            for frame in frames_reporting_errors(c, s):
                 if frame.time is None:
                     continue
                 idx = int(round(frame.time * fps))
@@ -291,6 +221,8 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
                     break
                 if idx in wanted:
                     worker.put((frame, idx))
+    except UndecodableData as e:
+        raise ItemFailed(str(e)) from None
     finally:
         cv2.setNumThreads(threads)  # after a decode error too: never leave the process single-threaded
     if not written_idx:
@@ -304,9 +236,9 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
                            "p90": round(float(np.percentile(dy, 90)), 4) if dy.size else None, "matches": int(dy.size)},
         "seconds": round(time.perf_counter() - t0, 3), "estimate_seconds": round(t_est, 3),
     }
-    atomic_write_json(out_dir / "frames.json", {
+    atomic_write_json(out_dir / ClipFiles.FRAMES, {
         "frame_index": written_idx, "timestamp_s": [i / fps for i in written_idx], "source_fps": fps})
-    atomic_write_json(out_dir / "calib.json", {
+    atomic_write_json(out_dir / ClipFiles.CALIB, {
         "K": [pin.fx, pin.fy, pin.cx, pin.cy], "width": W, "height": H, "hfov_deg": cfg.hfov_deg,
         "baseline_m": baseline_m, "R_right_in_left": R.tolist(), "misalignment": mis_fig,
         "residual_dy_px": figures["residual_dy_px"], "rate_hz": cfg.rate_hz,
@@ -351,9 +283,31 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     failed = [c for c in children if c[1] == FAILED]
     figures = {"clips": len(plans), "clips_done": done, "notes": notes, "baseline_m": baseline}
     reason = f"{len(failed)} of {len(plans)} clips failed (first: {failed[0][2]})" if failed else ""
-    return Outcome(FAILED if failed else DONE, reason, figures, children)
+    return Outcome(FAILED if failed else DONE, reason, figures, children, outputs=[ws.clip_dir(c) for c in done])
 
 
-STAGE = Stage("rectify", "video", _tasks, run, _complete,
+def summary(f: dict) -> list[str]:
+    """A video's clip count; a clip's frames, span, residual |dy| and lens rotation."""
+    parts = show(("clips", "frames"), f)
+    if "start_s" in f and "end_s" in f:
+        parts.append(f"span={f['start_s']:g}-{f['end_s']:g}s")
+    dy = f.get("residual_dy_px") or {}
+    if dy.get("p90") is not None:
+        parts.append(f"dy_p90={dy['p90']:.2f}px")
+    mis = (f.get("misalignment") or {}).get("euler_xyz_deg")
+    if mis:
+        parts.append("lens=" + ",".join(f"{v:+.2f}" for v in mis) + "deg")
+    return parts
+
+
+def _set_preview(cfg, on: bool) -> None:
+    if on:
+        cfg.rectify.preview = True
+
+
+PREVIEW = StageOption("--preview", "Write preview.png and anaglyph.png per clip.", bool, apply=_set_preview)
+
+STAGE = Stage("rectify", "video", run, upstream="probe", args=source_args, settings=RectifyConfig, summary=summary,
+              outputs="clips/<clip_id>/ rectified.mp4 (.avi), frames.json, calib.json",
               help="Cut clips and turn each eye into a rectified pinhole view, correcting the lens misalignment.",
-              check=_check)
+              options=(PREVIEW,))

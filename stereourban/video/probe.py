@@ -171,37 +171,22 @@ def _decode_at(container, stream, t: float, tolerance_s: float) -> np.ndarray | 
     return shown.to_ndarray(format="rgb24")
 
 
-def probe(path: str | Path, layout_override: str | None = None, check_frames: int = 4, min_eye_px: int = 256,
-          mono_max_parallax: float = 1.2, min_match_ratio: float = 0.15) -> ProbeResult:
-    """Probe ``path``. Raises Broken (unreadable) or Refused (not usable VR180 stereo) with the reason."""
+def _open(path: Path):
+    """The opened container, its video stream and first decoded frame; Broken/Refused with the reason."""
     import av
 
-    path = Path(path)
-    size = path.stat().st_size
-    if size == 0:
+    if path.stat().st_size == 0:
         raise Broken("empty file (0 bytes)")
     try:
         container = av.open(str(path))
     except (av.error.FFmpegError, OSError, ValueError) as e:
         raise Broken(f"not a readable media file ({type(e).__name__}: {e})") from None
-    with container:
+    try:
         if not container.streams.video:
             kinds = sorted({s.type for s in container.streams}) or ["none"]
             raise Refused(f"no video stream (streams: {', '.join(kinds)}): audio-only or not a video")
         vs = container.streams.video[0]
         vs.thread_type = "AUTO"
-        cc = vs.codec_context
-        width, height = cc.width, cc.height
-        rate = vs.average_rate or vs.guessed_rate or vs.base_rate
-        fps = float(rate) if rate else 0.0
-        if vs.duration is not None and vs.time_base is not None:
-            duration = float(vs.duration * vs.time_base)
-        elif container.duration is not None:
-            duration = container.duration / 1e6
-        else:
-            duration = 0.0
-        if width <= 0 or height <= 0 or fps <= 0:
-            raise Broken(f"video stream without a usable size or frame rate ({width}x{height} at {fps} fps)")
         first = None
         try:
             for frame in container.decode(vs):
@@ -211,89 +196,134 @@ def probe(path: str | Path, layout_override: str | None = None, check_frames: in
             raise Broken(f"the first frame does not decode ({type(e).__name__}: {e})") from None
         if first is None:
             raise Broken("no frame decodes: truncated or corrupt")
+    except BaseException:
+        container.close()
+        raise
+    return container, vs, first
 
-        meta = {"st3d": None, "sv3d": None, "bounds": None, "source": "none"}
-        sph = spherical.read(path) if container.format.name.startswith("mov") else spherical.SphericalInfo(None, None, None)
-        if sph.stereo or sph.projection:
-            meta.update(st3d=sph.stereo, sv3d=sph.projection, bounds=sph.bounds, source="mp4 boxes")
-        else:
-            sd = _side_data_metadata(first)
-            if sd:
-                meta.update(st3d=sd.get("stereo"), sv3d=sd.get("projection"), bounds=sd.get("bounds"), source="frame side data")
 
-        # --- layout
-        if layout_override:
-            if layout_override == "mono":
-                raise Refused("mono: the manifest says layout=mono; StereoUrban needs stereo")
-            layout, layout_source = layout_override, "manifest"
-        elif meta["st3d"] == "mono":
-            raise Refused("mono: st3d metadata says monoscopic")
-        elif meta["st3d"] in ("sbs", "rl", "tb"):
-            layout, layout_source = meta["st3d"], "metadata"
-        elif meta["st3d"]:
-            raise Refused(f"stereo mode {meta['st3d']} not supported")
-        else:
-            layout, layout_source = "", "content"
+def _timing(container, vs) -> tuple[int, int, float, float]:
+    """(width, height, fps, duration_s) of the video stream."""
+    cc = vs.codec_context
+    rate = vs.average_rate or vs.guessed_rate or vs.base_rate
+    fps = float(rate) if rate else 0.0
+    if vs.duration is not None and vs.time_base is not None:
+        duration = float(vs.duration * vs.time_base)
+    elif container.duration is not None:
+        duration = container.duration / 1e6
+    else:
+        duration = 0.0
+    if cc.width <= 0 or cc.height <= 0 or fps <= 0:
+        raise Broken(f"video stream without a usable size or frame rate ({cc.width}x{cc.height} at {fps} fps)")
+    return cc.width, cc.height, fps, duration
 
-        # --- projection
-        if meta["sv3d"] == "mesh":
-            raise Refused("fisheye mesh projection not supported yet (YouTube 'mesh' formats): "
-                          "re-download an equirectangular format")
-        if meta["sv3d"] in ("cubemap", "fisheye"):
-            raise Refused(f"{meta['sv3d']} projection not supported yet")
-        if meta["sv3d"] == "equirect":
-            b = meta["bounds"] or (0.0, 0.0, 0.0, 0.0)
-            hfov, vfov = 360.0 * (1 - b[2] - b[3]), 180.0 * (1 - b[0] - b[1])
-            projection_source = "metadata"
-        elif layout_source == "manifest":
-            hfov, vfov, projection_source = 180.0, 180.0, "assumed (manifest layout, no sv3d)"
-        elif meta["st3d"]:
-            raise Refused("stereo metadata but no projection (sv3d): a flat 3D video, not VR180; "
-                          "set layout in the manifest to treat it as 180-degree equirect")
-        else:
-            hfov = vfov = 180.0
-            projection_source = "assumed (no metadata)"
 
-        # --- content check on frames across the file
-        n = max(1, check_frames)
-        times = [duration * (i + 0.5) / n for i in range(n)] if duration > 0 else [0.0]
-        frames = [first.to_ndarray(format="rgb24")]
-        tol = max(2.5 / fps, 0.5)
-        for t in times[1:]:
-            img = _decode_at(container, vs, t, tol)
-            if img is None:
-                raise Broken(f"truncated or corrupt: no frame decodes at {t:.1f} s of {duration:.1f} s")
-            frames.append(img)
-        last_t = max(0.0, duration - 1.0 / fps * 2)
-        if duration > 0 and _decode_at(container, vs, last_t, tol) is None:
-            raise Broken(f"truncated: no frame decodes near the end ({last_t:.1f} s of {duration:.1f} s)")
+def _metadata(path: Path, container, first) -> dict[str, Any]:
+    """Spherical metadata: our MP4 box parser, else FFmpeg's frame side data."""
+    meta = {"st3d": None, "sv3d": None, "bounds": None, "source": "none"}
+    sph = spherical.read(path) if container.format.name.startswith("mov") else spherical.SphericalInfo(None, None, None)
+    if sph.stereo or sph.projection:
+        meta.update(st3d=sph.stereo, sv3d=sph.projection, bounds=sph.bounds, source="mp4 boxes")
+    else:
+        sd = _side_data_metadata(first)
+        if sd:
+            meta.update(st3d=sd.get("stereo"), sv3d=sd.get("projection"), bounds=sd.get("bounds"), source="frame side data")
+    return meta
 
+
+def _layout(layout_override: str | None, meta: dict[str, Any]) -> tuple[str, str]:
+    """(layout, where it came from); "" when the content must decide."""
+    if layout_override:
+        if layout_override == "mono":
+            raise Refused("mono: the manifest says layout=mono; StereoUrban needs stereo")
+        return layout_override, "manifest"
+    if meta["st3d"] == "mono":
+        raise Refused("mono: st3d metadata says monoscopic")
+    if meta["st3d"] in ("sbs", "rl", "tb"):
+        return meta["st3d"], "metadata"
+    if meta["st3d"]:
+        raise Refused(f"stereo mode {meta['st3d']} not supported")
+    return "", "content"
+
+
+def _projection(meta: dict[str, Any], layout_source: str) -> tuple[float, float, str]:
+    """(horizontal FOV, vertical FOV, where it came from) of an eye."""
+    if meta["sv3d"] == "mesh":
+        raise Refused("fisheye mesh projection not supported yet (YouTube 'mesh' formats): "
+                      "re-download an equirectangular format")
+    if meta["sv3d"] in ("cubemap", "fisheye"):
+        raise Refused(f"{meta['sv3d']} projection not supported yet")
+    if meta["sv3d"] == "equirect":
+        b = meta["bounds"] or (0.0, 0.0, 0.0, 0.0)
+        return 360.0 * (1 - b[2] - b[3]), 180.0 * (1 - b[0] - b[1]), "metadata"
+    if layout_source == "manifest":
+        return 180.0, 180.0, "assumed (manifest layout, no sv3d)"
+    if meta["st3d"]:
+        raise Refused("stereo metadata but no projection (sv3d): a flat 3D video, not VR180; "
+                      "set layout in the manifest to treat it as 180-degree equirect")
+    return 180.0, 180.0, "assumed (no metadata)"
+
+
+def _frames_across(container, vs, first, duration: float, fps: float, n: int) -> list[np.ndarray]:
+    """RGB frames spread over the file (the first included); Broken if the file is truncated."""
+    times = [duration * (i + 0.5) / n for i in range(n)] if duration > 0 else [0.0]
+    frames = [first.to_ndarray(format="rgb24")]
+    tol = max(2.5 / fps, 0.5)
+    for t in times[1:]:
+        img = _decode_at(container, vs, t, tol)
+        if img is None:
+            raise Broken(f"truncated or corrupt: no frame decodes at {t:.1f} s of {duration:.1f} s")
+        frames.append(img)
+    last_t = max(0.0, duration - 1.0 / fps * 2)
+    if duration > 0 and _decode_at(container, vs, last_t, tol) is None:
+        raise Broken(f"truncated: no frame decodes near the end ({last_t:.1f} s of {duration:.1f} s)")
+    return frames
+
+
+def _check_content(frames: list[np.ndarray], layout: str, said: str, mono_max_parallax: float,
+                   min_match_ratio: float) -> dict[str, Any]:
+    """The stereo evidence of the halves (medians over the frames); Refused when they are one
+    picture twice, unrelated pictures, or not two views of one scene."""
+    ev = [stereo_evidence(*split_eyes(f, layout)) for f in frames]
+    content = {k: float(np.median([e[k] for e in ev])) for k in ev[0]}
+    content["frames_checked"] = len(frames)
+    if content["parallax_ratio"] < mono_max_parallax:
+        raise Refused(f"mono: both halves identical (parallax ratio {content['parallax_ratio']:.2f} < "
+                      f"{mono_max_parallax:g}, p90 |dx| {content['dx_p90_px']:.2f} px): "
+                      "a monoscopic video in a stereo frame")
+    if content["hist_corr"] < 0.5:
+        raise Refused(f"{said}the {layout} halves are two unrelated pictures: their colours differ "
+                      f"(histogram correlation {content['hist_corr']:.2f})")
+    if content["features"] >= 30 and content["stereo_match_ratio"] < min_match_ratio:
+        raise Refused(f"{said}the {layout} halves are not two views of one scene: only "
+                      f"{100 * content['stereo_match_ratio']:.0f}% of features match with a stereo shift "
+                      f"(need {100 * min_match_ratio:.0f}%)")
+    return content
+
+
+def probe(path: str | Path, layout_override: str | None = None, check_frames: int = 4, min_eye_px: int = 256,
+          mono_max_parallax: float = 1.2, min_match_ratio: float = 0.15) -> ProbeResult:
+    """Probe ``path``. Raises Broken (unreadable) or Refused (not usable VR180 stereo) with the reason."""
+    path = Path(path)
+    container, vs, first = _open(path)
+    with container:
+        width, height, fps, duration = _timing(container, vs)
+        meta = _metadata(path, container, first)
+        layout, layout_source = _layout(layout_override, meta)
+        hfov, vfov, projection_source = _projection(meta, layout_source)
+        frames = _frames_across(container, vs, first, duration, fps, max(1, check_frames))
         if not layout:
             layout = _detect_layout(frames, width, height, mono_max_parallax, min_match_ratio)
-        ev = [stereo_evidence(*split_eyes(f, layout)) for f in frames]
-        content = {k: float(np.median([e[k] for e in ev])) for k in ev[0]}
-        content["frames_checked"] = len(frames)
-        if content["parallax_ratio"] < mono_max_parallax:
-            raise Refused(f"mono: both halves identical (parallax ratio {content['parallax_ratio']:.2f} < "
-                          f"{mono_max_parallax:g}, p90 |dx| {content['dx_p90_px']:.2f} px): "
-                          "a monoscopic video in a stereo frame")
         said = (f"metadata says {meta['st3d']} {meta['sv3d'] or 'no projection'} {hfov:g}x{vfov:g} deg, but "
                 if meta["st3d"] else "")
-        if content["hist_corr"] < 0.5:
-            raise Refused(f"{said}the {layout} halves are two unrelated pictures: their colours differ "
-                          f"(histogram correlation {content['hist_corr']:.2f})")
-        if content["features"] >= 30 and content["stereo_match_ratio"] < min_match_ratio:
-            raise Refused(f"{said}the {layout} halves are not two views of one scene: only "
-                          f"{100 * content['stereo_match_ratio']:.0f}% of features match with a stereo shift "
-                          f"(need {100 * min_match_ratio:.0f}%)")
-
+        content = _check_content(frames, layout, said, mono_max_parallax, min_match_ratio)
         (_, _, ew, eh), _ = eye_rects(layout, width, height)
         if min(ew, eh) < min_eye_px:
             raise Refused(f"eye too small: {ew}x{eh} px (minimum {min_eye_px})")
         frames_est = int(vs.frames) if vs.frames else int(round(duration * fps))
         return ProbeResult(
-            container=container.format.name, codec=cc.name, width=width, height=height, fps=fps,
-            duration_s=duration, frames=frames_est, bytes=size, has_audio=bool(container.streams.audio),
+            container=container.format.name, codec=vs.codec_context.name, width=width, height=height, fps=fps,
+            duration_s=duration, frames=frames_est, bytes=path.stat().st_size, has_audio=bool(container.streams.audio),
             layout=layout, layout_source=layout_source, projection="equirect", projection_source=projection_source,
             eye_width=ew, eye_height=eh, eye_hfov_deg=hfov, eye_vfov_deg=vfov, metadata=meta, content=content)
 
