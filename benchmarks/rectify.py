@@ -229,9 +229,10 @@ def stage_vs_decode(media: str, clip_s: float | None = None, reps: int = 3, code
             "estimate_s": figs["estimate_seconds"], "misalignment_deg": figs["misalignment"]["euler_xyz_deg"]}
 
 
-def loop_source(src: Path, out: Path, times: int) -> Path:
+def loop_source(src: Path, out: Path, times: int, mesh: bytes = b"") -> Path:
     """``src`` played ``times`` times in a row, by remuxing its packets with shifted timestamps
-    (no re-encode: the decode cost per frame is the source's)."""
+    (no re-encode: the decode cost per frame is the source's); tagged equi, or with ``mesh`` (an
+    mshp payload) its mesh twin: the same pixels, other metadata."""
     import av
 
     from stereourban.video import spherical
@@ -259,12 +260,12 @@ def loop_source(src: Path, out: Path, times: int) -> Path:
                     o.mux(pkt)
                 if k == 0:
                     span = last
-        spherical.inject(tmp, "sbs", (0.0, 0.0, 0.25, 0.25))
+        spherical.inject(tmp, "sbs", None if mesh else (0.0, 0.0, 0.25, 0.25), mesh)
     return out
 
 
 def _upscaled_source(src: Path, out: Path, size: tuple[int, int], seconds: float, codec: str, options: dict,
-                     bit_rate: int = 0) -> Path:
+                     bit_rate: int = 0, pix_fmt: str = "yuv420p") -> Path:
     """``src``'s first ``seconds`` resized to ``size`` (w, h), encoded with ``codec``, tagged as
     side-by-side VR180 (cached: made once)."""
     import av
@@ -279,7 +280,7 @@ def _upscaled_source(src: Path, out: Path, size: tuple[int, int], seconds: float
         fps = Fraction(s.average_rate).limit_denominator(1001)
         with av.open(str(tmp), "w", format="mp4") as o:
             st = o.add_stream(codec, rate=fps)
-            st.width, st.height, st.pix_fmt = size[0], size[1], "yuv420p"
+            st.width, st.height, st.pix_fmt = size[0], size[1], pix_fmt
             if bit_rate:
                 st.bit_rate = bit_rate
             st.options = {k: (v(fps) if callable(v) else str(v)) for k, v in options.items()}
@@ -310,6 +311,49 @@ def make_av1_source(src: Path, out: Path, seconds: float = 12.0, kbps: int = 120
     decoded by libdav1d. ``src``'s 960 px eyes upscaled 2x."""
     return _upscaled_source(src, out, (3840, 1920), seconds, "libsvtav1",
                             {"preset": 9, "svtav1-params": lambda fps: f"keyint={int(5 * fps)}"}, kbps * 1000)
+
+
+def make_hevc_source(src: Path, out: Path, size: tuple[int, int] = (5760, 2880), seconds: float = 12.0,
+                     kbps: int = 50000, pix_fmt: str = "yuv420p") -> Path:
+    """A VR180 camera original: HEVC (x265 ultrafast, ~50 Mb/s at 5.7K, keyframes every second),
+    side by side at camera size (5760x2880: 2880 px eyes; 7680x3840 for 8K), 8- or 10-bit."""
+    return _upscaled_source(src, out, size, seconds, "libx265",
+                            {"preset": "ultrafast", "x265-params": lambda fps: f"keyint={int(fps)}:log-level=error"},
+                            kbps * 1000, pix_fmt)
+
+
+def per_eye_mesh(eye_px: int, out_w: int, out_h: int, hfov: float = 90.0) -> dict:
+    """A mesh-tagged eye (an equirect lattice, as YouTube's 'mesh' streams hold): the map is built
+    once a clip from the mesh, then the per-frame remap is the equirect one. The build's time, the
+    map's largest difference from the closed-form equirect map, and the per-frame remap against
+    v360 and py360convert on the equivalent equirect eye (the same output)."""
+    from stereourban.geometry.camera import Equirect, Pinhole
+    from stereourban.geometry.mesh_eye import MeshEye
+    from stereourban.geometry.rectify import build_map, source_coords
+    from stereourban.video import mesh as M
+
+    pin = Pinhole.from_hfov(out_w, out_h, hfov)
+    payload = M.encode_mshp([M.equirect_lattice(180.0, 180.0, 1.0)])
+    t0 = time.perf_counter()
+    (m,) = M.parse_mshp(payload)
+    eye, _ = MeshEye.from_mesh(m.xyz, m.uv, m.triangles(), eye_px, eye_px)
+    maps = build_map(eye, pin, np.eye(3)), build_map(eye, pin, np.eye(3), scale=2)
+    build_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    build_map(Equirect(eye_px, eye_px), pin, np.eye(3)), build_map(Equirect(eye_px, eye_px), pin, np.eye(3), scale=2)
+    equi_build_s = time.perf_counter() - t0
+    a, b = source_coords(eye, pin, np.eye(3)), source_coords(Equirect(eye_px, eye_px), pin, np.eye(3))
+    img = _eye_image(eye_px)
+    out = np.empty((out_h, out_w, 3), np.uint8)
+    ours_ms = _timeit(lambda: maps[0].apply(img, out), 50)
+    ref = per_eye(eye_px, out_w, out_h, hfov)
+    return {"eye": f"{eye_px}x{eye_px} mesh (1-degree equirect lattice, {len(payload)} B dfl8)",
+            "view": f"{out_w}x{out_h} {hfov:g} deg", "map_build_s": round(build_s, 3),
+            "equirect_map_build_s": round(equi_build_s, 3),
+            "max_map_difference_px": round(float(max(np.abs(a[0] - b[0]).max(), np.abs(a[1] - b[1]).max())), 4),
+            "ours_ms": round(ours_ms, 3), "v360_ms": ref["v360_ms"], "py360convert_ms": ref["py360convert_ms"],
+            "speedup_vs_v360": round(ref["v360_ms"] / ours_ms, 1),
+            "speedup_vs_py360convert": round(ref["py360convert_ms"] / ours_ms, 1)}
 
 
 def memory_vs_length(media: str, lengths=(3.0, 12.0)) -> dict:

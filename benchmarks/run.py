@@ -12,6 +12,11 @@ alternatives and the decode floor in the same run, as JSON (benchmarks/report.js
   for both output codecs (h264, the default, and lossless ffvhuff), each run right after a
   decode-only pass, the median ratio over the rounds.
 - rectify_memory: peak RSS for a 3 s and a 12 s clip (flat: no clip held in memory).
+- real_sources (issue 16): rectify_per_eye_mesh (a mesh-tagged 2880 px eye: the map's build
+  once a clip, its distance from the equirect map, the per-frame remap against v360 and
+  py360convert); rectify_stage_real (the stage over decode-only on the YouTube-like 4K AV1
+  source and its mesh twin, and on a 5.7K HEVC camera original); rectify_memory_8k (peak RSS on
+  a 7680x3840 10-bit HEVC source, for a 1 s and a 4 s clip).
 - odometry: stereo VO frames/s (alone and with decoding; target >= 30 at 640x480) and its
   accuracy against ground truth (evo, SE(3); targets 0.5 % ATE and scale), with and without
   bundle adjustment, on the sample's two clips (run `make stages` first) and four more renders
@@ -88,7 +93,7 @@ def bench_decode_and_probe(video: Path) -> dict:
             "probe_s": round(pr, 2), "probe_over_decode": round(pr / decode, 3)}
 
 
-SECTIONS = ("rectify", "odometry", "shards", "scale_out", "policy", "synth")
+SECTIONS = ("rectify", "real_sources", "odometry", "shards", "scale_out", "policy", "synth")
 
 
 def main() -> None:
@@ -129,6 +134,25 @@ def main() -> None:
         report["rectify_stage"] = [rb.stage_vs_decode(str(sample)), rb.stage_vs_decode(str(long_sample)),
                                    rb.stage_vs_decode(str(long_uhd)), rb.stage_vs_decode(str(long_av1))]
         report["rectify_memory"] = rb.memory_vs_length(str(sample))
+    if want("real_sources"):  # issue 16: camera sizes, mesh twins, 8K memory
+        from stereourban.video import mesh as M
+
+        sample = Path(args.sample)
+        report["rectify_per_eye_mesh"] = [rb.per_eye_mesh(2880, 960, 720)]
+        av1 = rb.make_av1_source(sample, Path("data/bench/av1-3840x1920.mp4"))
+        lattice = M.encode_mshp([M.equirect_lattice(180.0, 180.0, 1.0)])
+        av1_equi = rb.loop_source(av1, Path("data/bench/av1-60s.mp4"), 5)
+        av1_mesh = rb.loop_source(av1, Path("data/bench/av1-60s-mesh.mp4"), 5, mesh=lattice)
+        hevc = rb.make_hevc_source(sample, Path("data/bench/hevc-5760x2880.mp4"), (5760, 2880), 10.0)
+        hevc_long = rb.loop_source(hevc, Path("data/bench/hevc-5760x2880-30s.mp4"), 3)
+        report["rectify_stage_real"] = [
+            dict(rb.stage_vs_decode(str(av1_equi), reps=2, codecs=("h264",)), tag="equi"),
+            dict(rb.stage_vs_decode(str(av1_mesh), reps=2, codecs=("h264",)), tag="mesh twin"),
+            dict(rb.stage_vs_decode(str(hevc_long), reps=2, codecs=("h264",)), tag="5.7K HEVC camera original")]
+        k8 = rb.make_hevc_source(sample, Path("data/bench/hevc10-7680x3840.mp4"), (7680, 3840), 4.0, 80000,
+                                 "yuv420p10le")
+        report["rectify_memory_8k"] = {"source": "7680x3840 HEVC 10-bit, 4 s",
+                                       **rb.memory_vs_length(str(k8), (1.0, 4.0))}
     if want("odometry"):
         from benchmarks import odometry as ob
 
@@ -159,12 +183,19 @@ def main() -> None:
     for e in report.get("rectify_per_eye", []) + report.get("rectify_per_eye_yuv420p", []):
         say(f"rectify {e['eye']} -> {e['view']}: ours {e['ours_ms']} ms/eye, v360 {e['v360_ms']} ms "
               f"({e['speedup_vs_v360']}x), py360convert {e['py360convert_ms']} ms ({e['speedup_vs_py360convert']}x)")
-    for e in report.get("rectify_stage", []):
+    for e in report.get("rectify_per_eye_mesh", []):
+        say(f"rectify {e['eye']} -> {e['view']}: map built in {e['map_build_s']} s once a clip (equirect "
+            f"{e['equirect_map_build_s']} s), within {e['max_map_difference_px']} px of the equirect map; remap "
+            f"{e['ours_ms']} ms/eye: {e['speedup_vs_v360']}x v360, {e['speedup_vs_py360convert']}x py360convert")
+    for e in report.get("rectify_stage", []) + report.get("rectify_stage_real", []):
         codecs = ", ".join(f"{c} {v['rectify_s']} s = {v['ratio']}x" for c, v in e["by_codec"].items())
-        say(f"rectify stage on {e['source']} ({e['clip_s']} s): decode-only {e['decode_only_s']} s; {codecs}")
+        tag = f" [{e['tag']}]" if "tag" in e else ""
+        say(f"rectify stage on {e['source']}{tag} ({e['clip_s']} s): decode-only {e['decode_only_s']} s; {codecs}")
     if report.get("rectify_memory"):
         m = report["rectify_memory"]
         say(f"rectify memory: {m} (long/short {m['ratio_long_over_short']})")
+    if report.get("rectify_memory_8k"):
+        say(f"rectify memory at 8K: {report['rectify_memory_8k']}")
     for o in report.get("odometry", {}).get("clips", []):
         if o.get("method") == "colmap":
             say(f"odometry {o['clip']} (colmap fallback): {o['registered']}/{o['frames']} frames registered in "

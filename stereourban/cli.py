@@ -178,7 +178,7 @@ def train_cmd(shards: Path = typer.Option(..., "--shards", help="Shard folder (W
 @app.command("evaluate")
 def evaluate_cmd(checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Policy checkpoint or run folder"),
                  shards: Path = typer.Option(..., "--shards"),
-                 split: str = typer.Option("test", "--split"),
+                 split: str = typer.Option("test", "--split", help="train, val, test, or all (every row of the folder)"),
                  baselines: str = typer.Option("constant-velocity,straight-to-goal", "--baselines",
                                                help="Comma-separated training-free baselines ('' for none)"),
                  compare: list[str] = typer.Option([], "--compare", help="NAME=CHECKPOINT, e.g. citywalker=runs/cw"),
@@ -198,6 +198,8 @@ def evaluate_cmd(checkpoint: Optional[Path] = typer.Option(None, "--checkpoint",
             _fail(f"--compare takes NAME=CHECKPOINT, got {c!r}")
         k, v = c.split("=", 1)
         others[k] = v
+    if split not in ("train", "val", "test", "all"):
+        _fail(f"--split must be train, val, test or all, got {split!r}")
     try:
         _check_executor(executor, "--executor")
         res = evaluate(checkpoint, shards, split, [b for b in baselines.split(",") if b], others, predictions, device,
@@ -310,6 +312,13 @@ def synth_cmd(out_dir: Path = typer.Argument(..., help="Folder for NAME.mp4 and 
               baseline: float = typer.Option(0.063, help="Stereo baseline, metres"),
               misalignment: str = typer.Option("0.25,-0.35,0.2", help="Right-eye rotation X,Y,Z in degrees"),
               pedestrians: int = typer.Option(-1, help="-1: the preset's number"),
+              projection: str = typer.Option("equirect", help="equirect (half-equirect eyes) or fisheye (equidistant)"),
+              fov: float = typer.Option(190.0, "--fov", help="Fisheye field of view, degrees"),
+              meta: str = typer.Option("equi", help="Spherical metadata: equi, mesh (equirect lattice or fisheye "
+                                       "mesh), none"),
+              container: str = typer.Option("mp4", help="mp4, or webm (VP9/AV1 with Matroska StereoMode + Projection)"),
+              codec: str = typer.Option("h264", help="h264, hevc, av1, vp9"),
+              pix_fmt: str = typer.Option("yuv420p", "--pix-fmt", help="yuv420p or yuv420p10le"),
               jobs: int = typer.Option(2, "--jobs", "-j"), quiet: bool = QuietOpt) -> None:
     """Render a synthetic VR180 walking video with exact ground truth."""
     from .synth.video import SynthConfig, render_video
@@ -320,7 +329,8 @@ def synth_cmd(out_dir: Path = typer.Argument(..., help="Folder for NAME.mp4 and 
     except ValueError:
         _fail(f"--misalignment must be three comma-separated degrees, got {misalignment!r}")
     cfg = SynthConfig(preset=preset, seconds=seconds, fps=fps, eye_width=w, eye_height=h, seed=seed, layout=layout,
-                      baseline_m=baseline, misalignment_deg=mis, pedestrians=pedestrians)
+                      baseline_m=baseline, misalignment_deg=mis, pedestrians=pedestrians, projection=projection,
+                      fov_deg=fov, meta=meta, container=container, codec=codec, pix_fmt=pix_fmt)
     try:
         cfg.validate()
     except ConfigError as e:

@@ -13,8 +13,9 @@ from urllib.parse import urlparse
 
 VIDEO_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 LAYOUTS = ("sbs", "tb", "mono", "rl")
+PROJECTIONS = ("equirect", "fisheye")
 REQUIRED = ("video_id", "url")
-OPTIONAL = ("title", "caption", "city", "license", "start_s", "end_s", "baseline_m", "layout")
+OPTIONAL = ("title", "caption", "city", "license", "start_s", "end_s", "baseline_m", "layout", "projection", "fov_deg")
 
 
 class ManifestError(ValueError):
@@ -35,6 +36,8 @@ class Source:
     end_s: float | None = None
     baseline_m: float | None = None
     layout: str | None = None
+    projection: str | None = None  # equirect or fisheye: for files without spherical metadata
+    fov_deg: float | None = None  # a fisheye's field of view, degrees
 
     @property
     def local_path(self) -> Path | None:
@@ -56,7 +59,8 @@ class Source:
         return cls(video_id=row["video_id"], url=row["url"], title=row.get("title", ""),
                    caption=row.get("caption", ""), city=row.get("city", ""), license=row.get("license", ""),
                    start_s=num(row.get("start_s")), end_s=num(row.get("end_s")),
-                   baseline_m=num(row.get("baseline_m")), layout=row.get("layout") or None)
+                   baseline_m=num(row.get("baseline_m")), layout=row.get("layout") or None,
+                   projection=row.get("projection") or None, fov_deg=num(row.get("fov_deg")))
 
 
 def _float(value: str, where: str, col: str, lo: float = 0.0) -> float | None:
@@ -137,10 +141,16 @@ def load_manifest(path: str | Path) -> list[Source]:
         baseline = _float(row.get("baseline_m"), where, "baseline_m")
         if baseline is not None and not 0.01 <= baseline <= 1.0:
             raise ManifestError(f"{where}: baseline_m {baseline} is outside 0.01-1.0 m")
+        projection = row.get("projection", "") or None
+        if projection is not None and projection not in PROJECTIONS:
+            raise ManifestError(f"{where}: projection {projection!r} is not one of {', '.join(PROJECTIONS)}")
+        fov = _float(row.get("fov_deg"), where, "fov_deg")
+        if fov is not None and not 60.0 <= fov <= 360.0:
+            raise ManifestError(f"{where}: fov_deg {fov} is outside 60-360 degrees")
         sources.append(Source(
             video_id=vid, url=url, title=row.get("title", ""), caption=row.get("caption", ""),
             city=row.get("city", ""), license=row.get("license", ""), start_s=start, end_s=end,
-            baseline_m=baseline, layout=layout))
+            baseline_m=baseline, layout=layout, projection=projection, fov_deg=fov))
     return sources
 
 

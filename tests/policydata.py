@@ -55,7 +55,8 @@ def walk_rows(clip_id: str, video_id: str, rng: np.random.Generator, n_rows: int
     return rows
 
 
-def make_shards(root: Path, train_videos: int = 6, test_videos: int = 3, rows: int = 40, seed: int = 0) -> Path:
+def make_shards(root: Path, train_videos: int = 6, test_videos: int = 3, rows: int = 40, seed: int = 0,
+                rate_hz: float = 1.0) -> Path:
     rng = np.random.default_rng(seed)
     parts = []
     for i in range(train_videos + test_videos):
@@ -64,7 +65,8 @@ def make_shards(root: Path, train_videos: int = 6, test_videos: int = 3, rows: i
         p = root / "samples" / f"{vid}-c000.parquet"
         write_part(p, walk_rows(f"{vid}-c000", vid, rng, rows))
         parts.append((f"{vid}-c000", split, p))
-    cfg = {"context": N, "horizon": H, "depth": True, "tracks": True, "track_grid": [4, 4]}
+    cfg = {"context": N, "horizon": H, "depth": True, "tracks": True, "track_grid": [4, 4], "rate_hz": rate_hz,
+           "stride_s": 0.0, "arrival": "time", "arrived_prob": 0.3, "arrived_steps": [6, 11], "far_steps": [11, 50]}
     pack(parts, root / "shards", 256, 16, 3, {"config": cfg, "image_size": [W_IMG, H_IMG],
                                                "sources": [{"video_id": c[:-5], "split": s} for c, s, _ in parts]})
     return root / "shards"

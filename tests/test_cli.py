@@ -123,3 +123,29 @@ def test_a_404_through_yt_dlp_fails_only_its_row_and_sets_the_exit_status(tmp_pa
     assert "download: 1 done, 0 filtered, 1 failed" in r.stderr and "failed gone: yt-dlp:" in r.stderr
     assert "HTTP Error 404" in r.stderr
     assert (tmp_path / "ws" / "videos" / "ok" / "source.media").read_bytes() == (www / "walk.mp4").read_bytes()
+
+
+def test_a_dual_fisheye_camera_original_through_the_command_line(tmp_path):
+    """synth writes an untagged dual-fisheye WebM; the manifest's projection/fov_deg columns place
+    it, a row without them is refused with the reason, and inspect shows what was found."""
+    r = cli("synth", tmp_path, "--preset", "walk", "--seconds", "1", "--fps", "10", "--eye-size", "320",
+            "--projection", "fisheye", "--fov", "190", "--meta", "none", "--container", "webm", "--codec", "vp9",
+            "--jobs", "1", "--quiet", "--name", "cam")
+    assert r.returncode == 0, r.stderr
+    m = tmp_path / "m.csv"
+    m.write_text("video_id,url,projection,fov_deg\nplaced,cam.webm,fisheye,190\nguessed,cam.webm,,\n")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[probe]\nmin_eye_px = 64\n")
+    ws = tmp_path / "ws"
+    for stage in ("download", "probe"):
+        r = cli(stage, "--manifest", m, "--workspace", ws, "--config", cfg, "--quiet")
+        assert r.returncode == 0, r.stderr  # a refusal is deliberate: exit 0
+    rep = json.loads(cli("inspect", "--workspace", ws, "--json").stdout)
+    v = {x["video_id"]: x["stages"]["probe"] for x in rep["videos"]}
+    assert v["placed"]["status"] == "done", v["placed"]
+    f = v["placed"]["figures"]
+    assert (f["projection"], f["container"], f["codec"], f["bit_depth"], f["fov_deg"]) == (
+        "fisheye", "matroska", "vp9", 8, "190x190")
+    assert v["guessed"]["status"] == "filtered" and "set projection=fisheye and fov_deg" in v["guessed"]["reason"]
+    table = cli("inspect", "--workspace", ws).stdout
+    assert "projection=fisheye" in table

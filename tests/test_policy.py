@@ -199,3 +199,31 @@ def test_train_config_rejects_unknown_keys(tmp_path):
     p.write_text("[train]\nmax_step = 3\n")
     with pytest.raises(Exception, match="max_step"):
         load_train_config(p)
+
+
+def test_a_checkpoint_refuses_labels_of_another_geometry_and_split_all_scores_every_row(tmp_path):
+    two_hz = make_shards(tmp_path / "two", rate_hz=2.0, train_videos=3, test_videos=1, rows=20)
+    one_hz = make_shards(tmp_path / "one", rate_hz=1.0, train_videos=3, test_videos=1, rows=20)
+    tc, mc = tiny(3)
+    train(two_hz, tmp_path / "run", tc, mc, "stereo4dwalker", progress=False)
+    meta = checkpoint.read_meta(checkpoint.resolve(tmp_path / "run"))
+    assert meta["extra"]["label_geometry"]["rate_hz"] == 2.0 and meta["extra"]["label_geometry"]["context"] == 5
+    with pytest.raises(ValueError, match=r"another geometry .*rate_hz trained 2\.0, here 1\.0; stride_s trained 0\.5"):
+        evaluate(tmp_path / "run", one_hz, "test")
+    r = CliRunner().invoke(app, ["evaluate", "--checkpoint", str(tmp_path / "run"), "--shards", str(one_hz), "--json"])
+    assert r.exit_code == 2 and "rate_hz trained 2.0, here 1.0" in r.output
+    # --split all: every row of a folder (a held-out set whose videos all hashed into one split)
+    res = evaluate(tmp_path / "run", two_hz, "all", baselines=["constant-velocity"])
+    assert res["policy"]["all"]["count"] == 4 * 20 and res["constant-velocity"]["all"]["count"] == 80
+    from fastapi.testclient import TestClient
+
+    from stereourban.policy.serve import create_app
+
+    client = TestClient(create_app(tmp_path / "run"))
+    assert client.get("/health").json()["label_geometry"]["rate_hz"] == 2.0
+    img = base64.b64encode(cv2.imencode(".png", np.full((120, 160, 3), 90, np.uint8))[1].tobytes()).decode()
+    req = {"frames": [img] * 5, "positions": [[0.0, 0.0]] * 5, "target": [0.0, 5.0], "right_frames": [img] * 5,
+           "intrinsics": [80.0, 80.0, 79.5, 59.5], "baseline_m": 0.063, "rate_hz": 1.0}
+    bad = client.post("/predict", json=req)
+    assert bad.status_code == 422 and "trained on labels at 2 Hz" in bad.text
+    assert client.post("/predict", json={**req, "rate_hz": 2.0}).status_code == 200

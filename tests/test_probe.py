@@ -33,10 +33,10 @@ def test_top_bottom_and_right_left(render, layout):
 
 
 def test_layout_from_content_when_there_is_no_metadata(render):
-    r = probe(render("sbs-nometa", metadata=False))
+    r = probe(render("sbs-nometa", meta="none"))
     assert (r.layout, r.layout_source) == ("sbs", "content")
     assert r.projection_source.startswith("assumed")
-    r = probe(render("tb-nometa", layout="tb", metadata=False))
+    r = probe(render("tb-nometa", layout="tb", meta="none"))
     assert (r.layout, r.layout_source) == ("tb", "content")
 
 
@@ -46,7 +46,7 @@ def test_non_square_eyes_are_normal_input(render):
 
 
 def test_manifest_layout_overrides_detection(render):
-    r = probe(render("sbs-nometa", metadata=False), layout_override="sbs")
+    r = probe(render("sbs-nometa", meta="none"), layout_override="sbs")
     assert r.layout_source == "manifest" and r.projection_source.startswith("assumed (manifest")
     with pytest.raises(Refused, match="not two views of one scene|unrelated"):
         probe(render("sbs"), layout_override="tb")  # a wrong override is caught by the content check

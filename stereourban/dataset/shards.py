@@ -30,8 +30,8 @@ from .schema import (COLUMNS, PART_SCHEMA, SCENARIOS, SCHEMA, SCHEMA_VERSION, ch
 
 SHAPED = [c.name for c in COLUMNS if c.part and c.shape and c.shape != ("*",)] + ["clip_id", "timestamp_s"]
 
-__all__ = ["RECORD", "SCENARIOS", "SCHEMA", "SCHEMA_VERSION", "SPLITS", "label_stats", "pack", "read_dataset",
-           "scenario_counts", "shard_files", "split_of", "write_part"]
+__all__ = ["RECORD", "SCENARIOS", "SCHEMA", "SCHEMA_VERSION", "SPLITS", "geometry_differences", "label_geometry",
+           "label_stats", "pack", "read_dataset", "scenario_counts", "shard_files", "split_of", "write_part"]
 
 RECORD = "_dataset.json"
 SPLITS = ("train", "val", "test")
@@ -128,9 +128,10 @@ def read_dataset(shards_dir: str | Path) -> dict[str, Any]:
 
 
 def shard_files(shards_dir: str | Path, split: str | None = None) -> list[Path]:
-    """The shard files of ``shards_dir`` (of one split), checked against the dataset record and
-    its schema."""
+    """The shard files of ``shards_dir`` (of one split; None or "all": every one), checked against
+    the dataset record and its schema."""
     d = Path(shards_dir)
+    split = None if split == "all" else split
     rec = read_dataset(d)
     check_record(rec, str(d))
     files = [d / s["file"] for s in rec["shards"] if split is None or s["split"] == split]
@@ -138,6 +139,45 @@ def shard_files(shards_dir: str | Path, split: str | None = None) -> list[Path]:
     if missing:
         raise FileNotFoundError(f"{d}: {RECORD} lists shards that are missing: {', '.join(missing)}")
     return files
+
+
+GEOMETRY_KEYS = ("rate_hz", "stride_s", "context", "horizon", "arrival", "arrived_prob", "arrived_steps", "far_steps",
+                 "arrive_radius_m", "arrive_within", "target_steps", "up")
+COORDINATE_FRAME = "current frame's ground plane: x right, y forward, metres"
+
+
+def label_geometry(record: dict[str, Any]) -> dict[str, Any]:
+    """What a model trained on these shards learnt to predict: the label rate and stride, context
+    N, horizon H, the arrival rule and its parameters, the image size, the coordinate frame and
+    the schema version. A checkpoint records it; evaluate and serve compare it."""
+    cfg = record.get("config") or {}
+    geo = {k: cfg[k] for k in GEOMETRY_KEYS if k in cfg}
+    if geo.get("stride_s") in (0, 0.0) and "rate_hz" in geo:
+        geo["stride_s"] = 1.0 / geo["rate_hz"]  # 0 means one label step
+    if geo.get("arrival") == "time":
+        for k in ("arrive_radius_m", "arrive_within", "target_steps"):
+            geo.pop(k, None)
+    elif geo.get("arrival") == "distance":
+        for k in ("arrived_prob", "arrived_steps", "far_steps"):
+            geo.pop(k, None)
+    geo["image_size"] = record.get("image_size")
+    geo["coordinate_frame"] = COORDINATE_FRAME
+    geo["schema_version"] = record.get("schema_version")
+    return geo
+
+
+def geometry_differences(trained: dict[str, Any], here: dict[str, Any]) -> list[str]:
+    """'key trained V, here W' for each entry that differs (keys either side lacks included)."""
+    out = []
+    for k in sorted(set(trained) | set(here)):
+        a, b = trained.get(k), here.get(k)
+        if isinstance(a, float) or isinstance(b, float):
+            same = a is not None and b is not None and abs(float(a) - float(b)) < 1e-9
+        else:
+            same = (list(a) if isinstance(a, tuple) else a) == (list(b) if isinstance(b, tuple) else b)
+        if not same:
+            out.append(f"{k} trained {a!r}, here {b!r}")
+    return out
 
 
 def label_stats(tables: list[pa.Table], horizon: int) -> dict[str, Any]:

@@ -1,4 +1,6 @@
-"""Equirect eye -> rectified pinhole stereo pair: maps, lens misalignment, residual check.
+"""Source eye -> rectified pinhole stereo pair: maps, lens misalignment, residual check.
+
+The source eye is any eye model of ``camera.py`` (equirect, fisheye, a projection mesh, posed).
 
 Rectified frame: the left eye's camera frame. The stereo baseline is taken along the left
 lens's x axis (a rig whose lenses sit side by side); the right lens is rotated by R (its
@@ -20,15 +22,9 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from .camera import Equirect, Pinhole
+from .camera import Pinhole
 
-
-def equirect_rays_at(eye: Equirect, uv: np.ndarray) -> np.ndarray:
-    """Unit rays (N, 3) of continuous OpenCV pixel coordinates (N, 2) in an equirect eye."""
-    lon = ((uv[:, 0] + 0.5) / eye.width - 0.5) * math.radians(eye.hfov_deg)
-    lat = (0.5 - (uv[:, 1] + 0.5) / eye.height) * math.radians(eye.vfov_deg)
-    cl = np.cos(lat)
-    return np.stack([cl * np.sin(lon), -np.sin(lat), cl * np.cos(lon)], axis=1)
+OUTSIDE = -1e5  # a map coordinate no image has: remap reads the border colour (black)
 
 
 @dataclass
@@ -60,19 +56,58 @@ def _rays_at(pinhole: Pinhole, scale: int) -> np.ndarray:
     return rays / np.linalg.norm(rays, axis=-1, keepdims=True)
 
 
-def build_map(eye: Equirect, pinhole: Pinhole, R_src_from_rect: np.ndarray, offset: tuple[int, int] = (0, 0),
-              scale: int = 1) -> RectifyMaps:
-    """Map for a pinhole view whose ray d (rectified frame) reads the source eye's ray
-    R_src_from_rect @ d. ``offset`` = (x, y) of the eye inside the decoded frame (luma pixels).
-    ``scale=2`` builds the map of a half-resolution chroma plane from a half-resolution source plane."""
+def source_coords(eye, pinhole: Pinhole, R_src_from_rect: np.ndarray, offset: tuple[int, int] = (0, 0),
+                  scale: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Float (x, y) coordinates in the decoded plane that each pinhole pixel reads: the view's
+    ray d (rectified frame) reads the source eye's ray R_src_from_rect @ d. ``offset`` = (x, y)
+    of the eye inside the decoded frame (luma pixels); ``scale=2``: a half-resolution chroma
+    plane from a half-resolution source plane. NaN where the eye has no image."""
     rays = _rays_at(pinhole, scale)
     h, w = rays.shape[:2]
-    src = rays.reshape(-1, 3) @ np.asarray(R_src_from_rect, float).T
-    uv = eye.project(src).reshape(h, w, 2)
+    R = np.asarray(R_src_from_rect, float)
+    if getattr(eye, "costly", False):
+        uv = _interpolated(eye, rays, R)
+    else:
+        uv = eye.project(rays.reshape(-1, 3) @ R.T).reshape(h, w, 2)
     mx = (uv[..., 0] + offset[0] + 0.5) / scale - 0.5  # luma -> plane coordinates (sample centres)
     my = (uv[..., 1] + offset[1] + 0.5) / scale - 0.5
+    return mx, my
+
+
+def _interpolated(eye, rays: np.ndarray, R: np.ndarray, step: int = 4) -> np.ndarray:
+    """``eye.project`` on every ``step``-th pixel (and the last row and column), bilinear between:
+    for a mesh eye, whose lookup costs, this is 16x less work; the map is smooth (within a
+    triangle exactly so, C0 across its edges), so the difference is a few thousandths of a pixel."""
+    h, w = rays.shape[:2]
+    ys = np.unique(np.r_[np.arange(0, h, step), h - 1])
+    xs = np.unique(np.r_[np.arange(0, w, step), w - 1])
+    coarse = eye.project(rays[np.ix_(ys, xs)].reshape(-1, 3) @ R.T).reshape(len(ys), len(xs), 2)
+    iy = np.clip(np.searchsorted(ys, np.arange(h), side="right") - 1, 0, len(ys) - 2)
+    ix = np.clip(np.searchsorted(xs, np.arange(w), side="right") - 1, 0, len(xs) - 2)
+    fy = ((np.arange(h) - ys[iy]) / (ys[iy + 1] - ys[iy]))[:, None, None]
+    fx = ((np.arange(w) - xs[ix]) / (xs[ix + 1] - xs[ix]))[None, :, None]
+    c00, c01 = coarse[iy][:, ix], coarse[iy][:, ix + 1]
+    c10, c11 = coarse[iy + 1][:, ix], coarse[iy + 1][:, ix + 1]
+    return (c00 * (1 - fx) + c01 * fx) * (1 - fy) + (c10 * (1 - fx) + c11 * fx) * fy
+
+
+def build_map(eye, pinhole: Pinhole, R_src_from_rect: np.ndarray, offset: tuple[int, int] = (0, 0),
+              scale: int = 1) -> RectifyMaps:
+    """The fixed-point remap table of ``source_coords`` (pixels without image read black)."""
+    mx, my = source_coords(eye, pinhole, R_src_from_rect, offset, scale)
+    bad = np.isnan(mx) | np.isnan(my)
+    mx, my = np.where(bad, OUTSIDE, mx), np.where(bad, OUTSIDE, my)
     m1, m2 = cv2.convertMaps(mx.astype(np.float32), my.astype(np.float32), cv2.CV_16SC2)
     return RectifyMaps(m1, m2)
+
+
+def view_fits(eye, pinhole: Pinhole, R_src_from_rect: np.ndarray, margin_deg: float = 1.0) -> bool:
+    """Whether the eye has an image for every ray of the view's border, ``margin_deg`` beyond it."""
+    wide = Pinhole.from_hfov(pinhole.width, pinhole.height,
+                             math.degrees(2 * math.atan(pinhole.width / 2 / pinhole.fx)) + 2 * margin_deg)
+    rays = wide.rays()
+    border = np.concatenate([rays[0], rays[-1], rays[:, 0], rays[:, -1]]).astype(float)
+    return bool(np.all(eye.covers(border @ np.asarray(R_src_from_rect, float).T)))
 
 
 def required_fov_deg(pinhole: Pinhole) -> tuple[float, float]:

@@ -13,6 +13,7 @@ import pyarrow.parquet as pq
 import torch
 
 from ..dataset.loader import ShardDataset, collate
+from ..dataset.shards import geometry_differences, label_geometry, read_dataset
 from ..workspace import atomic_path
 from . import checkpoint
 from .baselines import BASELINES
@@ -32,6 +33,22 @@ def labels(shards: Path, split: str) -> dict[str, Any]:
             "scenarios": [list(r["scenarios"]) for r in rows], "horizon": H}
 
 
+class GeometryMismatch(ValueError):
+    """A checkpoint asked to score labels of another geometry (rate, context, horizon, arrival...)."""
+
+
+def check_geometry(meta: dict, shards: Path, what: str) -> None:
+    """Refuse shards whose label geometry differs from the checkpoint's training shards, naming
+    each difference. A checkpoint from before the geometry was recorded is let through."""
+    trained = meta["extra"].get("label_geometry")
+    if trained is None:
+        return
+    diff = geometry_differences(trained, label_geometry(read_dataset(shards)))
+    if diff:
+        raise GeometryMismatch(f"{what} was trained on labels of another geometry than {shards}'s: " + "; ".join(diff)
+                               + ". Build the shards with the training shards' settings, or retrain")
+
+
 class _Predictor:
     """One loaded policy and its prediction loop; as a Ray actor, the checkpoint loads once per worker."""
 
@@ -44,6 +61,7 @@ class _Predictor:
                 batch_size: int = 16) -> tuple[np.ndarray, np.ndarray]:
         """(waypoints (S, H, 2), arrival probabilities (S,)) of the split's rows (or of ``indices``)."""
         shards = Path(shards)
+        check_geometry(self.meta, shards, self.meta["path"])
         reduce = int(self.meta["extra"].get("reduce", 0)) or _reduce_for(self.model, shards)
         ds = dataset_for(shards, split, self.model.cfg, reduce)
         if indices is not None:
@@ -91,8 +109,11 @@ def evaluate(ckpt: str | Path | None, shards: str | Path, split: str = "test", b
              backbone: torch.nn.Module | None = None, executor: str = "local", actors: int = 2,
              address: str = "") -> dict[str, dict]:
     """method -> scenario table; ``policy`` is ``ckpt``. Writes ``predictions`` (Parquet) for it.
-    ``executor="ray"`` predicts on a pool of ``actors`` Ray actors."""
+    ``split="all"`` scores every row of the folder. ``executor="ray"`` predicts on a pool of
+    ``actors`` Ray actors. A checkpoint refuses shards of another label geometry."""
     shards = Path(shards)
+    for path in ([ckpt] if ckpt else []) + list((compare or {}).values()):  # before any prediction
+        check_geometry(checkpoint.read_meta(checkpoint.resolve(path)) | {"path": str(path)}, shards, str(path))
     lab = labels(shards, split)
     if not len(lab["clip_id"]):
         raise ValueError(f"{shards}: the {split} split has no rows")

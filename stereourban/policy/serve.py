@@ -31,6 +31,8 @@ class PredictRequest(BaseModel):
     right_frames: list[str] | None = Field(None, description="N right views (stereo: depth by SGBM)")
     intrinsics: list[float] | None = Field(None, min_length=4, max_length=4, description="fx, fy, cx, cy of the frames")
     baseline_m: float | None = Field(None, gt=0)
+    rate_hz: float | None = Field(None, gt=0, description="the frames' rate (1 / their spacing); checked against "
+                                  "the label rate the model was trained on")
 
 
 class PredictResponse(BaseModel):
@@ -59,14 +61,21 @@ def create_app(ckpt: str | Path, device: str = "cpu", backbone: torch.nn.Module 
     cols, rows = meta["extra"].get("track_grid") or [16, 12]
     app = FastAPI(title="StereoUrban policy", version="1")
 
+    geometry = meta["extra"].get("label_geometry") or {}
+
     @app.get("/health")
     def health() -> dict:
         return {"status": "ok", "checkpoint": meta["path"], "step": meta["step"], "context": cfg.context,
-                "horizon": cfg.horizon, "depth": cfg.depth, "tracks": cfg.tracks and not cfg.cls_only}
+                "horizon": cfg.horizon, "depth": cfg.depth, "tracks": cfg.tracks and not cfg.cls_only,
+                "label_geometry": geometry}
 
     @app.post("/predict", response_model=PredictResponse)
     def predict(req: PredictRequest) -> PredictResponse:
         N = cfg.context
+        trained_hz = geometry.get("rate_hz")
+        if req.rate_hz is not None and trained_hz and abs(req.rate_hz - trained_hz) > 1e-6:
+            raise HTTPException(422, f"rate_hz: this model was trained on labels at {trained_hz:g} Hz (frames "
+                                     f"{1 / trained_hz:g} s apart); the request's frames are at {req.rate_hz:g} Hz")
         if len(req.frames) != N or len(req.positions) != N or any(len(p) != 2 for p in req.positions):
             raise HTTPException(422, f"this model takes {N} frames and {N} positions [x, y] (got "
                                      f"{len(req.frames)} frames, {len(req.positions)} positions)")

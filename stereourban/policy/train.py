@@ -24,6 +24,7 @@ import torch
 from tqdm import tqdm
 
 from ..config import ConfigError, from_dict
+from ..dataset.shards import label_geometry
 from ..dataset.loader import GroupedSampler, ShardDataset, collate
 from ..workspace import atomic_write_text
 from . import checkpoint
@@ -221,7 +222,8 @@ def train(shards: str | Path, run_dir: str | Path, tc: TrainConfig, mc: PolicyCo
                     last.update(v)
                 if step % tc.ckpt_every == 0 or step == tc.max_steps:
                     checkpoint.save(ck_dir / f"step-{step:07d}.safetensors", model, step, opt,
-                                    {"preset": preset, "reduce": tc.reduce, "track_grid": ds.record["config"].get("track_grid")})
+                                    {"preset": preset, "reduce": tc.reduce, "track_grid": ds.record["config"].get("track_grid"),
+                                     "label_geometry": label_geometry(ds.record)})
                     for old in sorted(ck_dir.glob("step-*.safetensors"))[:-tc.keep_checkpoints]:
                         old.unlink()
                     plot_losses(metrics_path, run / "loss.png")

@@ -1,7 +1,10 @@
 """Stage 2, probe: decide each downloaded file's VR180 layout, projection and field of view.
 
-Writes ``W/videos/<video_id>/probe.json``. Refused input (mono, flat, unsupported projection,
-audio-only) is recorded as ``filtered`` with the reason; unreadable files (empty, truncated,
+Writes ``W/videos/<video_id>/probe.json``: container, codec, bit depth, layout and stereo mode,
+projection (equirect with its bounds, fisheye with its FOV, or a mesh: its kind, coverage and
+digest), the eyes' places in the frame, and the content evidence. Refused input (mono, flat,
+unsupported or malformed projection, eyes that contradict it, audio-only) is recorded as
+``filtered`` with the reason; unreadable files (empty, truncated,
 corrupt) as ``failed``. Neither goes on to later stages.
 """
 
@@ -29,7 +32,7 @@ class ProbeConfig:
 
 
 def _args(item: str, source: Source, ws: Workspace) -> dict[str, Any]:
-    return {"layout": source.layout or ""}
+    return {"layout": source.layout or "", "projection": source.projection or "", "fov_deg": source.fov_deg}
 
 
 def run(task: Task, ctx: StageContext) -> Outcome:
@@ -37,7 +40,8 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     path = ctx.workspace.media_path(task.video_id)
     try:
         result = probe(path, task.args.get("layout") or None, cfg.check_frames, cfg.min_eye_px,
-                       cfg.mono_max_parallax, cfg.min_match_ratio)
+                       cfg.mono_max_parallax, cfg.min_match_ratio, task.args.get("projection") or None,
+                       task.args.get("fov_deg"))
     except Refused as e:
         raise Filtered(f"refused: {e}") from None
     except Broken as e:
@@ -50,4 +54,5 @@ def run(task: Task, ctx: StageContext) -> Outcome:
 STAGE = Stage("probe", "video", run, upstream="download", outputs="videos/<video_id>/probe.json",
               help="Read each file's VR180 layout and projection from its metadata, and check the content agrees.",
               args=_args, settings=ProbeConfig,
-              summary=partial(show, ("layout", "eye", "fov_deg", "fps", "duration_s", "stereo_match_ratio")))
+              summary=partial(show, ("layout", "projection", "eye", "fov_deg", "fps", "duration_s", "codec", "bit_depth",
+                                     "stereo_match_ratio")))

@@ -29,13 +29,13 @@ import cv2
 import numpy as np
 
 from ..config import setting
-from ..geometry.camera import Equirect, Pinhole
-from ..geometry.rectify import (build_map, equirect_rays_at, estimate_misalignment, match_eyes,
-                                required_fov_deg, vertical_residual)
+from ..geometry.camera import Pinhole
+from ..geometry.rectify import (build_map, estimate_misalignment, match_eyes, required_fov_deg, vertical_residual,
+                                view_fits)
 from ..ledger import DONE, FAILED
 from ..manifest import Source
 from ..video.decode import UndecodableData, as_yuv420p, frames_reporting_errors, gray_eyes, plane, spread_keyframes
-from ..video.probe import eye_rects
+from ..video.eyes import eye_models
 from ..workspace import ClipFiles, atomic_dir, atomic_write_json, read_json
 from .base import Filtered, ItemFailed, Outcome, Stage, StageContext, StageOption, Task, show, source_args
 
@@ -119,20 +119,30 @@ def clip_writer(out_dir, cfg, width: int, height: int):
     return VideoWriter(name, width, height, cfg.rate_hz, "ffvhuff", {"pred": "plane", "threads": "1"}, "avi")
 
 
-def _estimate(media: str, plan: ClipPlan, cfg, eye: Equirect, rects) -> tuple[np.ndarray, dict]:
+def _estimate(media: str, plan: ClipPlan, cfg, eyes) -> tuple[np.ndarray, dict]:
     """The right lens's rotation and its figures, matched on eyes of at most ESTIMATE_PX (sub-pixel
-    LK there is still far finer than the 0.05 degrees we need; big eyes would cost seconds a frame)."""
+    LK there is still far finer than the 0.05 degrees we need; big eyes would cost seconds a frame).
+    ``eyes``: [(model, rect)] of the left and right eye."""
     if not cfg.estimate_misalignment:
         return np.eye(3), {"euler_xyz_deg": [0.0, 0.0, 0.0], "estimated": False}
-    scale = min(1.0, ESTIMATE_PX / max(eye.width, eye.height))
-    small = Equirect(int(round(eye.width * scale)), int(round(eye.height * scale)), eye.hfov_deg, eye.vfov_deg)
+    (left, lrect), (right, rrect) = eyes
+    scale = min(1.0, ESTIMATE_PX / max(lrect[2], lrect[3], rrect[2], rrect[3]))
+    small_l, small_r = (left.scaled(scale), right.scaled(scale)) if scale < 1.0 else (left, right)
 
     def rays(f) -> tuple[np.ndarray, np.ndarray]:
-        gl, gr = gray_eyes(f, rects)
+        gl, gr = gray_eyes(f, (lrect, rrect))
         if scale < 1.0:
-            gl, gr = (cv2.resize(g, (small.width, small.height), interpolation=cv2.INTER_AREA) for g in (gl, gr))
-        pl, pr = match_eyes(gl, gr, max_points=cfg.estimate_points)
-        return equirect_rays_at(small, pl), equirect_rays_at(small, pr)
+            gl = cv2.resize(gl, (small_l.width, small_l.height), interpolation=cv2.INTER_AREA)
+            gr = cv2.resize(gr, (small_r.width, small_r.height), interpolation=cv2.INTER_AREA)
+        if gl.shape != gr.shape:  # two meshes: the eyes' rectangles may differ a little
+            gr = cv2.resize(gr, (gl.shape[1], gl.shape[0]), interpolation=cv2.INTER_AREA)
+            pl, pr = match_eyes(gl, gr, max_points=cfg.estimate_points)
+            pr = (pr + 0.5) * [small_r.width / gl.shape[1], small_r.height / gl.shape[0]] - 0.5
+        else:
+            pl, pr = match_eyes(gl, gr, max_points=cfg.estimate_points)
+        dl, dr = small_l.rays_at(pl), small_r.rays_at(pr)
+        ok = np.isfinite(dl).all(axis=1) & np.isfinite(dr).all(axis=1)  # outside an image circle / mesh
+        return dl[ok], dr[ok]
 
     # frames match on two threads (OpenCV releases the GIL) while the next one decodes
     with ThreadPoolExecutor(2) as pool:
@@ -143,7 +153,7 @@ def _estimate(media: str, plan: ClipPlan, cfg, eye: Equirect, rects) -> tuple[np
         raise ItemFailed(f"no frame decodes in {plan.start_s:.2f}-{plan.end_s:.2f} s")
     dl, dr = (np.concatenate(x) for x in zip(*found))
     try:
-        mis = estimate_misalignment(dl, dr, 0.3 / small.px_per_rad_x)
+        mis = estimate_misalignment(dl, dr, 0.3 / small_l.px_per_rad_x)
     except ValueError as e:
         raise ItemFailed(f"cannot estimate the lens misalignment: {e}") from None
     return mis.R, {"euler_xyz_deg": [round(float(v), 4) for v in mis.euler_xyz_deg], "matches": mis.matches,
@@ -156,24 +166,25 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
 
     from ..video.io import Background
 
-    eye = Equirect(probe["eye_width"], probe["eye_height"], probe["eye_hfov_deg"], probe["eye_vfov_deg"])
+    eyes = eye_models(probe, Path(media))
+    (left, lrect), (right, rrect) = eyes
     pin = Pinhole.from_hfov(cfg.width, cfg.height, cfg.hfov_deg)
-    need_h, need_v = required_fov_deg(pin)
-    if need_h + 1.0 > eye.hfov_deg / 2 or need_v + 1.0 > eye.vfov_deg / 2:
+    if not view_fits(left, pin, np.eye(3)) or not view_fits(right, pin, np.eye(3)):
+        need_h, need_v = required_fov_deg(pin)
         raise ItemFailed(f"a {cfg.hfov_deg:g} deg view ({2 * need_h:.0f}x{2 * need_v:.0f} deg with corners) does not "
-                         f"fit in the eye's {eye.hfov_deg:g}x{eye.vfov_deg:g} deg field of view")
-    rects = eye_rects(probe["layout"], probe["width"], probe["height"])
-    (lx, ly, _, _), (rx, ry, _, _) = rects
+                         f"fit in the eye's {left.describe()} field of view")
     t0 = time.perf_counter()
 
     # 1. the misalignment
-    R, mis_fig = _estimate(media, plan, cfg, eye, rects)
+    R, mis_fig = _estimate(media, plan, cfg, eyes)
     t_est = time.perf_counter() - t0
 
     # 2. maps: luma at full size, chroma at half size, each straight from the source eye; the
     #    two eyes' tables joined, so one remap per plane writes the side-by-side output frame
-    luma = build_map(eye, pin, np.eye(3), (lx, ly)).beside(build_map(eye, pin, R.T, (rx, ry)))
-    chroma = build_map(eye, pin, np.eye(3), (lx, ly), 2).beside(build_map(eye, pin, R.T, (rx, ry), 2))
+    lo, ro = lrect[:2], rrect[:2]
+    luma = build_map(left, pin, np.eye(3), lo).beside(build_map(right, pin, R.T, ro))
+    chroma = build_map(left, pin, np.eye(3), lo, 2).beside(build_map(right, pin, R.T, ro, 2))
+    t_maps = time.perf_counter() - t0 - t_est
 
     # 3. one sequential pass: this thread decodes; a second one remaps, checks and encodes each
     #    sampled frame, so the decoder never waits for them (both release the GIL)
@@ -235,6 +246,7 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
         "residual_dy_px": {"median": round(float(np.median(dy)), 4) if dy.size else None,
                            "p90": round(float(np.percentile(dy, 90)), 4) if dy.size else None, "matches": int(dy.size)},
         "seconds": round(time.perf_counter() - t0, 3), "estimate_seconds": round(t_est, 3),
+        "maps_seconds": round(t_maps, 3),
     }
     atomic_write_json(out_dir / ClipFiles.FRAMES, {
         "frame_index": written_idx, "timestamp_s": [i / fps for i in written_idx], "source_fps": fps})
@@ -243,7 +255,10 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
         "baseline_m": baseline_m, "R_right_in_left": R.tolist(), "misalignment": mis_fig,
         "residual_dy_px": figures["residual_dy_px"], "rate_hz": cfg.rate_hz,
         "clip": {"start_s": plan.start_s, "end_s": plan.end_s},
-        "source": {k: probe[k] for k in ("layout", "eye_width", "eye_height", "eye_hfov_deg", "eye_vfov_deg", "fps", "width", "height")},
+        "source": {k: probe.get(k) for k in ("layout", "eye_width", "eye_height", "eye_hfov_deg", "eye_vfov_deg", "fps",
+                                             "width", "height", "projection", "fisheye_fov_deg", "pose_ypr_deg",
+                                             "eye_rects")},
+        "projection": {"kind": probe.get("projection", "equirect"), "mesh": probe.get("mesh")},
         "axes": "OpenCV camera axes; rectified frame = left lens frame; baseline along +x",
     })
     if missing > cfg.max_missing_frac * len(wanted):

@@ -2,8 +2,13 @@
 
 Output, for ``name`` in ``out_dir``::
 
-    <name>.mp4            H.264, side-by-side half-equirect eyes (or tb / rl / mono / dup),
-                          st3d + sv3d spherical metadata like Google's injector writes
+    <name>.mp4            side-by-side eyes (or tb / rl / mono / dup): half-equirect (180 x 180)
+                          or equidistant fisheye (``projection``, ``fov_deg``), H.264 by default
+                          (``codec`` hevc / av1 / vp9, ``pix_fmt`` yuv420p10le), with st3d + sv3d
+                          metadata like Google's injector writes: ``equi``, a ``mesh`` (an equirect
+                          lattice, or a fisheye mesh for fisheye eyes) or none (``meta``)
+    <name>.webm           the same as a WebM (``container``: VP9 or AV1, Matroska StereoMode and
+                          Projection elements)
     <name>.gt/left.tum    left-eye camera-to-world poses, source clock (frame / fps)
     <name>.gt/right.tum   right-eye poses (baseline and lens misalignment applied)
     <name>.gt/rig.json    baseline, misalignment, fps, sizes, path length, the config
@@ -25,7 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..config import ConfigError, from_dict
-from ..geometry.camera import Equirect
+from ..geometry.camera import Equirect, Fisheye
 from ..geometry.poses import make_pose, rot_xyz_deg, write_tum
 from ..workspace import atomic_dir, atomic_write_json
 from .path import PathPlan, camera_poses, path_length_m
@@ -33,6 +38,10 @@ from .render import Renderer
 from .scene import Scene, build_scene
 
 LAYOUTS = ("sbs", "rl", "tb", "mono", "dup")
+PROJECTIONS = ("equirect", "fisheye")
+METAS = ("equi", "mesh", "none")
+CONTAINERS = ("mp4", "webm")
+PIX_FMTS = ("yuv420p", "yuv420p10le")
 RENDERER_VERSION = 2  # bump when the same config renders differently (2: jointed pedestrians, plain clothes)
 PRESETS = ("walk", "crowd", "stand", "straight")
 
@@ -57,7 +66,13 @@ class SynthConfig:
     gop_s: float = 2.0  # keyframe interval, like typical uploads (x264's default would be 250 frames)
     noise_sigma: float = 1.5  # sensor noise, 8-bit levels
     depth_every_s: float = 1.0  # ground-truth range maps every this many seconds (0: none)
-    metadata: bool = True  # write st3d/sv3d
+    projection: str = "equirect"  # equirect (180 x 180 half-equirect eyes) or fisheye (equidistant, fov_deg)
+    fov_deg: float = 190.0  # fisheye field of view
+    meta: str = "equi"  # spherical metadata: equi (the projection's own box: an equirect crop), mesh, none
+    container: str = "mp4"  # mp4 or webm (VP9 / AV1 with Matroska StereoMode and Projection)
+    codec: str = "h264"  # h264, hevc, av1, vp9
+    pix_fmt: str = "yuv420p"  # or yuv420p10le
+    bitrate_kbps: int = 0  # a target bitrate instead of crf (a streaming re-encode's), 0: crf
 
     def validate(self) -> None:
         if self.preset not in PRESETS:
@@ -70,6 +85,16 @@ class SynthConfig:
             raise ConfigError("eye sizes must be even and at least 16 px (H.264 needs even sizes)")
         if len(self.misalignment_deg) != 3:
             raise ConfigError("misalignment_deg needs three angles (X, Y, Z, degrees)")
+        for key, allowed in (("projection", PROJECTIONS), ("meta", METAS), ("container", CONTAINERS),
+                             ("codec", ("h264", "hevc", "av1", "vp9")), ("pix_fmt", PIX_FMTS)):
+            if getattr(self, key) not in allowed:
+                raise ConfigError(f"unknown {key} {getattr(self, key)!r} (choose from {', '.join(allowed)})")
+        if self.container == "webm" and self.codec not in ("vp9", "av1"):
+            raise ConfigError(f"a WebM holds VP9 or AV1, not {self.codec}")
+        if self.projection == "fisheye" and self.meta == "equi":
+            raise ConfigError("fisheye eyes have no equi box: use meta mesh (a fisheye mesh) or none")
+        if self.projection == "fisheye" and not 120 <= self.fov_deg <= 250:
+            raise ConfigError(f"fov_deg {self.fov_deg} is outside 120-250 degrees")
 
     @property
     def n_frames(self) -> int:
@@ -138,8 +163,16 @@ def _init_worker(cfg_dict: dict) -> None:
     cfg = from_dict(SynthConfig, cfg_dict, "synth")
     scene, _ = make_scene(cfg)
     times, left, right = trajectory(cfg)
-    _W.update(cfg=cfg, renderer=Renderer(scene), times=times, left=left, right=right,
-              eye=Equirect(cfg.eye_width, cfg.eye_height, 180.0, 180.0))
+    eye = eye_model(cfg)
+    _W.update(cfg=cfg, renderer=Renderer(scene), times=times, left=left, right=right, eye=eye,
+              inside=eye.inside() if isinstance(eye, Fisheye) else None)
+
+
+def eye_model(cfg: SynthConfig):
+    """The camera model every eye is rendered with."""
+    if cfg.projection == "fisheye":
+        return Fisheye(cfg.eye_width, cfg.eye_height, cfg.fov_deg)
+    return Equirect(cfg.eye_width, cfg.eye_height, 180.0, 180.0)
 
 
 def _render_frame(i: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
@@ -153,6 +186,9 @@ def _render_frame(i: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | N
         if cfg.layout in ("mono", "dup") and k == 1:
             break
         rgb, rng_m = r.render(_W["eye"], pose, t)
+        if _W["inside"] is not None:  # a fisheye lens images a circle; the rest of the sensor is dark
+            rgb[~_W["inside"]] = 0.0
+            rng_m = np.where(_W["inside"], rng_m, np.inf)
         gain = np.float32(1.0 if k == 0 else 1.035)  # the two lenses never expose quite alike
         img = rgb * (255.0 * gain)
         img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(cfg.noise_sigma)
@@ -172,22 +208,36 @@ def _render_frame(i: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | N
     return np.ascontiguousarray(frame), depth
 
 
+def _metadata(cfg: SynthConfig) -> tuple[bytes, tuple | None]:
+    """(mshp payload, equi bounds) of the file's projection metadata (both empty: none)."""
+    from ..video import mesh
+
+    if cfg.meta == "none":
+        return b"", None
+    if cfg.meta == "equi":
+        return b"", (0.0, 0.0, 0.25, 0.25)  # each eye: 180 x 180 degrees
+    if cfg.projection == "fisheye":
+        return mesh.encode_mshp([mesh.fisheye_mesh(cfg.fov_deg, 1.0, cfg.eye_width, cfg.eye_height)]), None
+    return mesh.encode_mshp([mesh.equirect_lattice(180.0, 180.0, 1.0)]), None
+
+
 def render_video(cfg: SynthConfig, out_dir: str | Path, name: str, jobs: int = 2, progress: bool = True) -> Path:
-    """Render ``cfg`` to ``out_dir/name.mp4`` with ground truth beside it; returns the mp4 path."""
-    from ..video import spherical
-    from ..video.io import H264Writer
+    """Render ``cfg`` to ``out_dir/name.mp4`` (or ``.webm``) with ground truth beside it; returns its path."""
+    from ..video import matroska, spherical
     from ..workspace import atomic_path
+    from .encode import SourceWriter
 
     cfg.validate()
     out_dir = Path(out_dir)
-    mp4 = out_dir / f"{name}.mp4"
+    mp4 = out_dir / f"{name}.{cfg.container}"
     gt_dir = out_dir / f"{name}.gt"
     cfg_dict = dataclasses.asdict(cfg)
     times, left, right = trajectory(cfg)
     width, height = cfg.frame_size
     with atomic_dir(gt_dir) as gt, atomic_path(mp4) as tmp:
         (gt / "depth").mkdir()
-        writer = H264Writer(tmp, width, height, cfg.fps, crf=cfg.crf, gop=max(1, int(round(cfg.gop_s * cfg.fps))))
+        writer = SourceWriter(tmp, width, height, cfg.fps, cfg.container, cfg.codec, cfg.pix_fmt, cfg.crf,
+                              max(1, int(round(cfg.gop_s * cfg.fps))), cfg.bitrate_kbps)
         bar = tqdm(total=cfg.n_frames, desc=f"render {name}", unit="frame", disable=not progress, file=sys.stderr)
 
         def consume(i: int, frame: np.ndarray, depth) -> None:
@@ -205,11 +255,17 @@ def render_video(cfg: SynthConfig, out_dir: str | Path, name: str, jobs: int = 2
             with mp.get_context("spawn").Pool(jobs, initializer=_init_worker, initargs=(cfg_dict,)) as pool:
                 for i, (frame, depth) in enumerate(pool.imap(_render_frame, range(cfg.n_frames), chunksize=2)):
                     consume(i, frame, depth)
-        writer.close()
+        stereo = {"sbs": "sbs", "rl": "rl", "tb": "tb", "dup": "sbs", "mono": "mono"}[cfg.layout]
+        mshp, bounds = _metadata(cfg)
+        if cfg.container == "webm":
+            proj = (matroska.projection_element(3, mshp) if mshp else
+                    matroska.projection_element(1, spherical.equi_payload(bounds)) if bounds else b"")
+            writer.close(stereo if cfg.meta != "none" else None, proj)
+        else:
+            writer.close(stereo)
+            if cfg.meta != "none":
+                spherical.inject(tmp, stereo, bounds, mshp)
         bar.close()
-        if cfg.metadata:
-            stereo = {"sbs": "sbs", "rl": "rl", "tb": "tb", "dup": "sbs", "mono": "mono"}[cfg.layout]
-            spherical.inject(tmp, stereo, (0.0, 0.0, 0.25, 0.25))  # each eye: 180 x 180 degrees
         write_tum(gt / "left.tum", times, left)
         write_tum(gt / "right.tum", times, right)
         steps = np.linalg.norm(np.diff(left[:, :3, 3], axis=0), axis=1)
@@ -220,7 +276,9 @@ def render_video(cfg: SynthConfig, out_dir: str | Path, name: str, jobs: int = 2
             "misalignment_deg_xyz": list(cfg.misalignment_deg),
             "right_from_left": rig_transform(cfg).tolist(),
             "fps": cfg.fps, "frames": cfg.n_frames, "duration_s": cfg.n_frames / cfg.fps,
-            "eye_width": cfg.eye_width, "eye_height": cfg.eye_height, "eye_hfov_deg": 180.0, "eye_vfov_deg": 180.0,
+            "eye_width": cfg.eye_width, "eye_height": cfg.eye_height, "projection": cfg.projection,
+            "eye_hfov_deg": cfg.fov_deg if cfg.projection == "fisheye" else 180.0,
+            "eye_vfov_deg": cfg.fov_deg if cfg.projection == "fisheye" else 180.0,
             "frame_width": width, "frame_height": height, "layout": cfg.layout,
             "path_length_m": float(steps.sum()),
             "depth": "range along each ray in metres (float16, inf = sky), left and right eye",

@@ -15,13 +15,13 @@ class VideoWriter:
 
     def __init__(self, path: str | Path, width: int, height: int, fps: float, codec: str = "libx264",
                  options: dict[str, str] | None = None, format: str | None = None,
-                 container_options: dict[str, str] | None = None):
+                 container_options: dict[str, str] | None = None, pix_fmt: str = "yuv420p"):
         import av
 
         self.rate = Fraction(fps).limit_denominator(1001)
         self.container = av.open(str(path), mode="w", format=format, options=container_options or {})
         self.stream = self.container.add_stream(codec, rate=self.rate)
-        self.stream.width, self.stream.height, self.stream.pix_fmt = width, height, "yuv420p"
+        self.stream.width, self.stream.height, self.stream.pix_fmt = width, height, pix_fmt
         self.stream.options = dict(options or {})
         self.count = 0
 

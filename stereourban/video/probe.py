@@ -1,10 +1,13 @@
 """Probe a media file: container facts, VR180 layout and projection, and a content check.
 
-The layout comes from (in order) the manifest's ``layout``, Google's spherical metadata
-(st3d/sv3d boxes, or FFmpeg's frame side data for other containers), or the content itself.
-Whatever decides it, the content must agree: the two eyes of a stereo frame are two views of
-one scene, so features match with a small vertical offset and a one-sided horizontal shift;
-one picture twice (mono uploaded as stereo) or two unrelated pictures are refused.
+The layout comes from (in order) the manifest's ``layout``, the spherical metadata (MP4
+st3d/sv3d boxes, Matroska StereoMode/Projection elements, or FFmpeg's frame side data), or the
+content itself. The projection comes from the manifest's ``projection`` (with ``fov_deg`` for a
+fisheye), the metadata (equirect with its crop bounds, or a mesh: ``video/mesh.py``), or is
+assumed equirect 180 x 180. Whatever decides them, the content must agree: the two eyes of a
+stereo frame are two views of one scene (one picture twice, or two unrelated pictures, are
+refused), and an eye that is an image circle on black is a fisheye, never an equirect eye
+(and the other way round): what cannot be placed is refused, never guessed.
 """
 
 from __future__ import annotations
@@ -15,10 +18,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
-from . import spherical
+from . import mesh as meshmod
+from .content import NoLayout, detect_layout, image_circles, split_eyes, stereo_evidence
+from .eyes import eye_rects, mesh_eyes, read_metadata
+from .matroska import MatroskaError
+
+__all__ = ["Broken", "ProbeResult", "Refused", "eye_rects", "probe", "summarise"]
 
 
 class Refused(Exception):
@@ -40,38 +47,26 @@ class ProbeResult:
     frames: int
     bytes: int
     has_audio: bool
-    layout: str  # sbs, rl, tb
+    layout: str  # sbs, rl, tb, custom (a mesh per eye)
     layout_source: str  # manifest, metadata, content
-    projection: str  # equirect
-    projection_source: str  # metadata, assumed
+    projection: str  # equirect, fisheye, mesh
+    projection_source: str  # metadata (mp4 boxes / webm elements), manifest, assumed
     eye_width: int
     eye_height: int
     eye_hfov_deg: float
     eye_vfov_deg: float
+    pix_fmt: str = ""
+    bit_depth: int = 8
+    stereo_mode: str | None = None  # as the metadata says (st3d / StereoMode), None without
+    fisheye_fov_deg: float | None = None
+    mesh: dict[str, Any] | None = None  # kind (equirect-lattice, fisheye, mesh), coverage, size, digest
+    pose_ypr_deg: list[float] | None = None  # the projection's pose (prhd / ProjectionPose*)
+    eye_rects: list[list[int]] = field(default_factory=list)  # (x, y, w, h) of the left and right eye
     metadata: dict[str, Any] = field(default_factory=dict)
     content: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-
-def eye_rects(layout: str, width: int, height: int) -> tuple[tuple[int, int, int, int], tuple[int, int, int, int]]:
-    """(x, y, w, h) of the left and right eye inside a frame."""
-    if layout == "sbs":
-        w = width // 2
-        return (0, 0, w, height), (w, 0, w, height)
-    if layout == "rl":
-        w = width // 2
-        return (w, 0, w, height), (0, 0, w, height)
-    if layout == "tb":
-        h = height // 2
-        return (0, 0, width, h), (0, h, width, h)
-    raise ValueError(f"not a stereo layout: {layout!r}")
-
-
-def split_eyes(frame: np.ndarray, layout: str) -> tuple[np.ndarray, np.ndarray]:
-    (lx, ly, lw, lh), (rx, ry, rw, rh) = eye_rects(layout, frame.shape[1], frame.shape[0])
-    return frame[ly:ly + lh, lx:lx + lw], frame[ry:ry + rh, rx:rx + rw]
 
 
 def _side_data_metadata(frame) -> dict[str, Any]:
@@ -93,63 +88,6 @@ def _side_data_metadata(frame) -> dict[str, Any]:
             if proj == 2:
                 out["bounds"] = (top, bottom, left, right)
     return out
-
-
-def _gray_small(img: np.ndarray, max_w: int = 640) -> np.ndarray:
-    g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
-    if g.shape[1] > max_w:
-        s = max_w / g.shape[1]
-        g = cv2.resize(g, (max_w, max(1, int(round(g.shape[0] * s)))), interpolation=cv2.INTER_AREA)
-    return g
-
-
-def stereo_evidence(left: np.ndarray, right: np.ndarray) -> dict[str, float]:
-    """How much two eye images look like a stereo pair of one scene.
-
-    Returns the parallax ratio (mean |L - R| after matching R's brightness to L, divided by
-    L's own mean one-pixel-shift difference: ~0 for one picture twice, whatever compression
-    added; several for a real pair, whose near structure shifts by pixels), the correlation
-    of the eyes' hue-saturation
-    histograms (two eyes of one scene have nearly the same colours; works without texture),
-    the fraction of left ORB features matched in the right eye with a stereo-like shift
-    (|dy| small, dx not strongly negative), and the 90th percentile of |dx| of those matches
-    (0 for one picture twice).
-    """
-    hist = []
-    for img in (left, right):
-        hsv = cv2.cvtColor(np.ascontiguousarray(img[::4, ::4]), cv2.COLOR_RGB2HSV) if img.ndim == 3 else None
-        if hsv is None:
-            hist.append(cv2.calcHist([np.ascontiguousarray(img[::4, ::4])], [0], None, [32], [0, 256]))
-        else:
-            hist.append(cv2.calcHist([hsv], [0, 1], None, [30, 16], [0, 180, 0, 256]))
-    hist_corr = float(cv2.compareHist(hist[0], hist[1], cv2.HISTCMP_CORREL))
-    gl, gr = _gray_small(left), _gray_small(right)
-    if gl.shape != gr.shape:
-        gr = cv2.resize(gr, (gl.shape[1], gl.shape[0]), interpolation=cv2.INTER_AREA)
-    fl, fr = gl.astype(np.float32), gr.astype(np.float32)
-    fr = (fr - fr.mean()) / max(float(fr.std()), 1e-3) * float(fl.std()) + float(fl.mean())
-    diff = float(np.mean(np.abs(fl - fr)))
-    texture = float(np.mean(np.abs(fl[:, 1:] - fl[:, :-1])))
-    parallax = diff / max(texture, 1e-3)
-    h, w = gl.shape
-    # central part of each eye: equirect distortion is mild there and both eyes see it
-    crop = (slice(int(0.2 * h), int(0.8 * h)), slice(int(0.15 * w), int(0.85 * w)))
-    orb = cv2.ORB_create(nfeatures=1500, fastThreshold=10)
-    kl, dl = orb.detectAndCompute(np.ascontiguousarray(gl[crop]), None)
-    kr, dr = orb.detectAndCompute(np.ascontiguousarray(gr[crop]), None)
-    if dl is None or dr is None or len(kl) < 20 or len(kr) < 20:
-        return {"parallax_ratio": parallax, "hist_corr": hist_corr, "features": float(len(kl or [])),
-                "stereo_match_ratio": 0.0, "dx_p90_px": 0.0}
-    matches = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(dl, dr, k=2)
-    good = [m[0] for m in matches if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
-    pl = np.array([kl[m.queryIdx].pt for m in good]).reshape(-1, 2)
-    pr = np.array([kr[m.trainIdx].pt for m in good]).reshape(-1, 2)
-    dx, dy = pl[:, 0] - pr[:, 0], pl[:, 1] - pr[:, 1]
-    ok = (np.abs(dy) < max(2.0, 0.012 * h)) & (dx > -max(2.0, 0.01 * w)) & (dx < 0.25 * w)
-    ratio = float(ok.sum()) / max(len(kl), 1)
-    p90 = float(np.percentile(np.abs(dx[ok]), 90)) if ok.any() else 0.0
-    return {"parallax_ratio": parallax, "hist_corr": hist_corr, "features": float(len(kl)), "stereo_match_ratio": ratio,
-            "dx_p90_px": p90}
 
 
 def _decode_at(container, stream, t: float, tolerance_s: float) -> np.ndarray | None:
@@ -219,12 +157,12 @@ def _timing(container, vs) -> tuple[int, int, float, float]:
 
 
 def _metadata(path: Path, container, first) -> dict[str, Any]:
-    """Spherical metadata: our MP4 box parser, else FFmpeg's frame side data."""
-    meta = {"st3d": None, "sv3d": None, "bounds": None, "source": "none"}
-    sph = spherical.read(path) if container.format.name.startswith("mov") else spherical.SphericalInfo(None, None, None)
-    if sph.stereo or sph.projection:
-        meta.update(st3d=sph.stereo, sv3d=sph.projection, bounds=sph.bounds, source="mp4 boxes")
-    else:
+    """The container's spherical metadata, else FFmpeg's frame side data."""
+    try:
+        meta = read_metadata(path, container.format.name)
+    except MatroskaError as e:
+        raise Refused(f"malformed Matroska header: {e}") from None
+    if meta["source"] == "none":
         sd = _side_data_metadata(first)
         if sd:
             meta.update(st3d=sd.get("stereo"), sv3d=sd.get("projection"), bounds=sd.get("bounds"), source="frame side data")
@@ -246,22 +184,69 @@ def _layout(layout_override: str | None, meta: dict[str, Any]) -> tuple[str, str
     return "", "content"
 
 
-def _projection(meta: dict[str, Any], layout_source: str) -> tuple[float, float, str]:
-    """(horizontal FOV, vertical FOV, where it came from) of an eye."""
+@dataclass
+class _Projection:
+    kind: str  # equirect, fisheye, mesh
+    source: str
+    hfov: float
+    vfov: float
+    fisheye_fov: float | None = None
+    mesh: dict[str, Any] | None = None
+    rects: list | None = None  # for a mesh: from its uv
+
+
+def _projection(meta: dict[str, Any], layout: str, layout_source: str, override: str | None, fov_deg: float | None,
+                width: int, height: int) -> _Projection:
+    """How each eye's pixels map to directions; Refused when it is unsupported or malformed."""
+    if override == "fisheye":
+        if not fov_deg:
+            raise Refused("projection=fisheye needs fov_deg in the manifest (the lens's field of view, e.g. 190)")
+        return _Projection("fisheye", "manifest", fov_deg, fov_deg, fisheye_fov=fov_deg)
+    if override == "equirect":
+        b = meta["bounds"] if meta["sv3d"] == "equirect" and meta["bounds"] else (0.0, 0.0, 0.25, 0.25)
+        return _Projection("equirect", "manifest", 360.0 * (1 - b[2] - b[3]), 180.0 * (1 - b[0] - b[1]))
+    where = "metadata"  # which container structure said it: metadata["source"]
     if meta["sv3d"] == "mesh":
-        raise Refused("fisheye mesh projection not supported yet (YouTube 'mesh' formats): "
-                      "re-download an equirectangular format")
-    if meta["sv3d"] in ("cubemap", "fisheye"):
-        raise Refused(f"{meta['sv3d']} projection not supported yet")
+        try:
+            eyes, meshes = mesh_eyes(meta["private"], meta["st3d"] or layout, width, height)
+        except meshmod.MeshError as e:
+            raise Refused(f"mesh projection: {e}") from None
+        info = meshmod.describe(meshes[0])
+        info.update(meshes=len(meshes), digest=meshmod.digest(meta["private"]), bytes=len(meta["private"]),
+                    encoding=meta["private"][8:12].decode("ascii", "replace").strip())
+        if info["kind"] == "fisheye":
+            hfov = vfov = info["fov_deg"]
+        else:
+            hfov, vfov = info["yaw_deg"][1] - info["yaw_deg"][0], info["pitch_deg"][1] - info["pitch_deg"][0]
+        return _Projection("mesh", where, hfov, vfov, fisheye_fov=info.get("fov_deg"), mesh=info,
+                           rects=[list(r) for _, r in eyes])
+    if meta["sv3d"] in ("cubemap", "fisheye") or (meta["sv3d"] and meta["sv3d"] != "equirect"):
+        raise Refused(f"{meta['sv3d']} projection not supported")
     if meta["sv3d"] == "equirect":
         b = meta["bounds"] or (0.0, 0.0, 0.0, 0.0)
-        return 360.0 * (1 - b[2] - b[3]), 180.0 * (1 - b[0] - b[1]), "metadata"
+        return _Projection("equirect", where, 360.0 * (1 - b[2] - b[3]), 180.0 * (1 - b[0] - b[1]))
     if layout_source == "manifest":
-        return 180.0, 180.0, "assumed (manifest layout, no sv3d)"
+        return _Projection("equirect", "assumed (manifest layout, no sv3d)", 180.0, 180.0)
     if meta["st3d"]:
         raise Refused("stereo metadata but no projection (sv3d): a flat 3D video, not VR180; "
                       "set layout in the manifest to treat it as 180-degree equirect")
-    return 180.0, 180.0, "assumed (no metadata)"
+    return _Projection("equirect", "assumed (no metadata)", 180.0, 180.0)
+
+
+def _check_circles(frames: list[np.ndarray], rects, proj: _Projection) -> dict[str, Any]:
+    """Equirect eyes fill their rectangle; fisheye eyes are image circles on black. A source whose
+    eyes contradict its projection is refused (a mesh says itself where its image is)."""
+    circles, ev = image_circles(frames, rects)
+    if proj.kind == "equirect" and circles:
+        said = "the metadata says equirect" if proj.source.startswith("metadata") else (
+            "the manifest says equirect" if proj.source == "manifest" else "there is no projection metadata")
+        raise Refused(f"{said}, but each eye is an image circle on black (corners p90 {ev['corner_p90']:.0f}, "
+                      f"inside the circle {ev['ring_mean']:.0f}): a dual-fisheye file; set projection=fisheye and "
+                      "fov_deg in the manifest")
+    if proj.kind == "fisheye" and not circles:
+        raise Refused(f"the manifest says fisheye, but the eyes are no image circles (their corners hold picture: "
+                      f"p90 {ev['corner_p90']:.0f}): an equirect file? drop the projection override")
+    return {"image_circles": circles, **{f"circle_{k}": v for k, v in ev.items()}}
 
 
 def _frames_across(container, vs, first, duration: float, fps: float, n: int) -> list[np.ndarray]:
@@ -280,11 +265,11 @@ def _frames_across(container, vs, first, duration: float, fps: float, n: int) ->
     return frames
 
 
-def _check_content(frames: list[np.ndarray], layout: str, said: str, mono_max_parallax: float,
+def _check_content(frames: list[np.ndarray], rects, layout: str, said: str, mono_max_parallax: float,
                    min_match_ratio: float) -> dict[str, Any]:
     """The stereo evidence of the halves (medians over the frames); Refused when they are one
     picture twice, unrelated pictures, or not two views of one scene."""
-    ev = [stereo_evidence(*split_eyes(f, layout)) for f in frames]
+    ev = [stereo_evidence(*split_eyes(f, rects)) for f in frames]
     content = {k: float(np.median([e[k] for e in ev])) for k in ev[0]}
     content["frames_checked"] = len(frames)
     if content["parallax_ratio"] < mono_max_parallax:
@@ -301,8 +286,15 @@ def _check_content(frames: list[np.ndarray], layout: str, said: str, mono_max_pa
     return content
 
 
+def _bit_depth(vs) -> tuple[str, int]:
+    fmt = vs.codec_context.pix_fmt or ""
+    depth = 10 if "10" in fmt else 12 if "12" in fmt else 16 if "16" in fmt else 8
+    return fmt, depth
+
+
 def probe(path: str | Path, layout_override: str | None = None, check_frames: int = 4, min_eye_px: int = 256,
-          mono_max_parallax: float = 1.2, min_match_ratio: float = 0.15) -> ProbeResult:
+          mono_max_parallax: float = 1.2, min_match_ratio: float = 0.15, projection_override: str | None = None,
+          fov_deg: float | None = None) -> ProbeResult:
     """Probe ``path``. Raises Broken (unreadable) or Refused (not usable VR180 stereo) with the reason."""
     path = Path(path)
     container, vs, first = _open(path)
@@ -310,46 +302,42 @@ def probe(path: str | Path, layout_override: str | None = None, check_frames: in
         width, height, fps, duration = _timing(container, vs)
         meta = _metadata(path, container, first)
         layout, layout_source = _layout(layout_override, meta)
-        hfov, vfov, projection_source = _projection(meta, layout_source)
         frames = _frames_across(container, vs, first, duration, fps, max(1, check_frames))
+        if not layout and meta["sv3d"] == "mesh":
+            layout, layout_source = "custom", "metadata"
         if not layout:
-            layout = _detect_layout(frames, width, height, mono_max_parallax, min_match_ratio)
-        said = (f"metadata says {meta['st3d']} {meta['sv3d'] or 'no projection'} {hfov:g}x{vfov:g} deg, but "
+            try:
+                layout = detect_layout(frames, width, height, mono_max_parallax, min_match_ratio)
+            except NoLayout as e:
+                raise Refused(str(e)) from None
+        proj = _projection(meta, layout, layout_source, projection_override, fov_deg, width, height)
+        rects = proj.rects or [list(r) for r in eye_rects(layout, width, height)]
+        said = (f"metadata says {meta['st3d']} {meta['sv3d'] or 'no projection'} {proj.hfov:g}x{proj.vfov:g} deg, but "
                 if meta["st3d"] else "")
-        content = _check_content(frames, layout, said, mono_max_parallax, min_match_ratio)
-        (_, _, ew, eh), _ = eye_rects(layout, width, height)
+        content = _check_content(frames, rects, layout, said, mono_max_parallax, min_match_ratio)
+        if proj.kind != "mesh":
+            content.update(_check_circles(frames, rects, proj))
+        ew, eh = rects[0][2], rects[0][3]
         if min(ew, eh) < min_eye_px:
             raise Refused(f"eye too small: {ew}x{eh} px (minimum {min_eye_px})")
         frames_est = int(vs.frames) if vs.frames else int(round(duration * fps))
+        pix_fmt, depth = _bit_depth(vs)
         return ProbeResult(
             container=container.format.name, codec=vs.codec_context.name, width=width, height=height, fps=fps,
             duration_s=duration, frames=frames_est, bytes=path.stat().st_size, has_audio=bool(container.streams.audio),
-            layout=layout, layout_source=layout_source, projection="equirect", projection_source=projection_source,
-            eye_width=ew, eye_height=eh, eye_hfov_deg=hfov, eye_vfov_deg=vfov, metadata=meta, content=content)
-
-
-def _detect_layout(frames: list[np.ndarray], width: int, height: int, mono_max_parallax: float,
-                   min_match_ratio: float) -> str:
-    """Pick sbs or tb from the content when no metadata says; refuse when neither fits."""
-    scores = {}
-    for layout in ("sbs", "tb"):
-        (_, _, ew, eh), _ = eye_rects(layout, width, height)
-        if ew < 16 or eh < 16:
-            continue
-        ev = [stereo_evidence(*split_eyes(f, layout)) for f in frames[:2]]
-        scores[layout] = float(np.median([e["stereo_match_ratio"] for e in ev]))
-        if np.median([e["parallax_ratio"] for e in ev]) < mono_max_parallax:
-            return layout  # identical halves: the mono check reports it with figures
-    best = max(scores, key=scores.get) if scores else None
-    if best is None or scores[best] < min_match_ratio:
-        detail = ", ".join(f"{k} {100 * v:.0f}%" for k, v in scores.items())
-        raise Refused(f"no stereo layout found: no st3d metadata and neither halves match as a stereo pair ({detail})")
-    return best
+            layout=layout, layout_source=layout_source, projection=proj.kind, projection_source=proj.source,
+            eye_width=ew, eye_height=eh, eye_hfov_deg=proj.hfov, eye_vfov_deg=proj.vfov, pix_fmt=pix_fmt,
+            bit_depth=depth, stereo_mode=meta["st3d"], fisheye_fov_deg=proj.fisheye_fov, mesh=proj.mesh,
+            pose_ypr_deg=list(meta["pose"]) if meta["pose"] else None, eye_rects=rects,
+            metadata={k: v for k, v in meta.items() if k != "private"}, content=content)
 
 
 def summarise(p: ProbeResult) -> dict[str, Any]:
     """Key figures for the ledger."""
+    kind = p.projection if p.projection != "mesh" else f"mesh:{(p.mesh or {}).get('kind', 'mesh')}"
     return {"layout": p.layout, "layout_source": p.layout_source, "eye": f"{p.eye_width}x{p.eye_height}",
             "fov_deg": f"{p.eye_hfov_deg:g}x{p.eye_vfov_deg:g}", "fps": round(p.fps, 3),
             "duration_s": round(p.duration_s, 3), "codec": p.codec, "size": f"{p.width}x{p.height}",
+            "container": p.container.split(",")[0], "bit_depth": p.bit_depth, "projection": kind,
+            "projection_source": p.projection_source, "stereo_mode": p.stereo_mode,
             "stereo_match_ratio": round(p.content.get("stereo_match_ratio", math.nan), 3)}

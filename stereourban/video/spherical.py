@@ -22,7 +22,7 @@ from ..workspace import atomic_write_bytes
 
 CONTAINERS = {b"moov", b"trak", b"mdia", b"minf", b"stbl", b"sv3d", b"proj", b"edts", b"udta", b"dinf"}
 VISUAL_ENTRIES = {b"avc1", b"avc3", b"hvc1", b"hev1", b"vp09", b"av01", b"mp4v"}
-STEREO_MODES = {0: "mono", 1: "tb", 2: "sbs", 4: "rl"}
+STEREO_MODES = {0: "mono", 1: "tb", 2: "sbs", 3: "custom", 4: "rl"}
 
 
 @dataclass(frozen=True)
@@ -31,6 +31,7 @@ class SphericalInfo:
     projection: str | None  # 'equirect', 'cubemap', 'mesh', or None when there is no sv3d box
     bounds: tuple[float, float, float, float] | None  # equirect crop (top, bottom, left, right), fractions
     yaw_pitch_roll: tuple[float, float, float] | None = None
+    private: bytes = b""  # the projection box's payload (for a mesh: the mshp bytes, see video/mesh.py)
 
     @property
     def hfov_deg(self) -> float | None:
@@ -129,6 +130,7 @@ def read(path: str | Path) -> SphericalInfo:
     entry = _find_video_entry(data)
     stereo = projection = None
     bounds = ypr = None
+    private = b""
     if entry:
         typ, start, hdr, size = entry[-1]
         for t, s, h, z in _boxes(data, start + hdr + 78, start + size):
@@ -149,7 +151,8 @@ def read(path: str | Path) -> SphericalInfo:
                             projection = "cubemap"
                         elif t3 == b"mshp":
                             projection = "mesh"
-    return SphericalInfo(stereo, projection, bounds, ypr)
+                            private = bytes(data[s3 + h3:s3 + z3])
+    return SphericalInfo(stereo, projection, bounds, ypr, private)
 
 
 def _full_box(typ: bytes, body: bytes) -> bytes:
@@ -160,18 +163,26 @@ def _box(typ: bytes, body: bytes) -> bytes:
     return struct.pack(">I4s", 8 + len(body), typ) + body
 
 
-def build_boxes(stereo: str, bounds: tuple[float, float, float, float]) -> bytes:
-    """st3d + sv3d (equirect) boxes as Google's injector writes them."""
+def equi_payload(bounds: tuple[float, float, float, float]) -> bytes:
+    """An ``equi`` box's payload (FullBox version/flags and the 0.32 crop bounds)."""
+    return b"\0\0\0\0" + struct.pack(">IIII", *(min(int(round(b * 2**32)), 2**32 - 1) for b in bounds))
+
+
+def build_boxes(stereo: str, bounds: tuple[float, float, float, float] | None = None, mesh: bytes = b"",
+                yaw_pitch_roll: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> bytes:
+    """st3d + sv3d boxes as Google's injector writes them: an ``equi`` projection with ``bounds``,
+    or an ``mshp`` one with the payload ``mesh`` (video/mesh.py ``encode_mshp``)."""
     mode = {v: k for k, v in STEREO_MODES.items()}[stereo]
     st3d = _full_box(b"st3d", bytes([mode]))
     svhd = _full_box(b"svhd", b"StereoUrban synthetic renderer\0")
-    prhd = _full_box(b"prhd", struct.pack(">iii", 0, 0, 0))
-    equi = _full_box(b"equi", struct.pack(">IIII", *(min(int(round(b * 2**32)), 2**32 - 1) for b in bounds)))
-    return st3d + _box(b"sv3d", svhd + _box(b"proj", prhd + equi))
+    prhd = _full_box(b"prhd", struct.pack(">iii", *(int(round(v * 65536)) for v in yaw_pitch_roll)))
+    data = _box(b"mshp", mesh) if mesh else _box(b"equi", equi_payload(bounds or (0.0, 0.0, 0.0, 0.0)))
+    return st3d + _box(b"sv3d", svhd + _box(b"proj", prhd + data))
 
 
-def inject(path: str | Path, stereo: str, bounds: tuple[float, float, float, float]) -> None:
-    """Add st3d/sv3d to the video sample entry of an MP4 in place (atomically).
+def inject(path: str | Path, stereo: str, bounds: tuple[float, float, float, float] | None = None,
+           mesh: bytes = b"", yaw_pitch_roll: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+    """Add st3d/sv3d (see ``build_boxes``) to the video sample entry of an MP4 in place (atomically).
 
     Box sizes on the path up are grown; chunk offsets (stco/co64) are shifted when moov
     precedes mdat.
@@ -181,7 +192,7 @@ def inject(path: str | Path, stereo: str, bounds: tuple[float, float, float, flo
     entry = _find_video_entry(bytes(data))
     if entry is None:
         raise ValueError(f"{path}: no video sample entry to carry spherical metadata")
-    extra = build_boxes(stereo, bounds)
+    extra = build_boxes(stereo, bounds, mesh, yaw_pitch_roll)
     typ, start, hdr, size = entry[-1]
     insert_at = start + size
     for _, s, h, z in entry:
