@@ -252,6 +252,22 @@ def evaluate_odometry_cmd(workspace: Path = WorkspaceOpt,
         _fail("nothing to evaluate", 1)
 
 
+@app.command("export")
+def export_cmd(workspace: Path = WorkspaceOpt,
+               fmt: str = typer.Option(..., "--format", help="kitti, opencv or ros (per trajectory segment)"),
+               out: Path = typer.Option(..., "--out", help="Folder for OUT/<segment>/...")) -> None:
+    """Trajectories and calibration as KITTI odometry, OpenCV stereo YAML or ROS camera_info files."""
+    from .export.camera_formats import ExportError, export
+
+    if not workspace.is_dir():
+        _fail(f"workspace {workspace} does not exist")
+    try:
+        written = export(Workspace(workspace), fmt, out)
+    except ExportError as e:
+        _fail(str(e))
+    typer.echo(f"{len(written)} file(s) in {out}")
+
+
 @app.command("inspect")
 def inspect_cmd(workspace: Optional[Path] = typer.Option(None, "--workspace", "-w", help="A workspace to report on."),
                 shards: Optional[Path] = typer.Option(None, "--shards", help="A shard folder: counts, scenario mix "

@@ -53,6 +53,8 @@ def test_mesh_webm_and_10_bit_sources_probe_with_what_they_are(render):
     assert (we.projection, we.eye_hfov_deg, we.stereo_mode) == ("equirect", 180.0, "sbs")
     h = probe(render("rs-hevc10", codec="hevc", pix_fmt="yuv420p10le"), **SMALL)
     assert (h.codec, h.bit_depth, h.pix_fmt) == ("hevc", 10, "yuv420p10le")
+    a = probe(render("rs-av1", codec="av1"), **SMALL)
+    assert a.codec in ("libdav1d", "av1") and a.projection == "equirect"
     tp = matroska.read_projection(render("rs-webm", container="webm", codec="vp9", meta="mesh"))
     assert tp.projection == "mesh" and mesh.parse_mshp(tp.private)[0].triangles().shape[1] == 3
 
@@ -74,6 +76,27 @@ def test_corrupt_and_unsupported_projections_are_refused_by_name(render, tmp_pat
     reencode(render("rs-equi"), flat, "webm", "vp9", "sbs", matroska.projection_element(0))
     with pytest.raises(Refused, match="a flat 3D video"):
         probe(flat, **SMALL)
+
+
+def test_an_mkv_written_by_ffmpeg_says_its_stereo_mode(render, tmp_path):
+    """FFmpeg's Matroska muxer writes StereoMode from stream metadata (and no mesh): our reader
+    finds it; stereo without a projection is a flat 3D film, refused."""
+    mkv = tmp_path / "flat3d.mkv"
+    with av.open(str(render("rs-equi")), "r") as i, av.open(str(mkv), "w", format="matroska") as o:
+        ist = i.streams.video[0]
+        ost = o.add_stream("libx264", rate=10)
+        ost.width, ost.height, ost.pix_fmt = ist.codec_context.width, ist.codec_context.height, "yuv420p"
+        ost.metadata["stereo_mode"] = "left_right"
+        for f in i.decode(ist):
+            f.pts = None
+            for pkt in ost.encode(f):
+                o.mux(pkt)
+        for pkt in ost.encode():
+            o.mux(pkt)
+    tp = matroska.read_projection(mkv)
+    assert (tp.doctype, tp.stereo, tp.projection) == ("matroska", "sbs", None)
+    with pytest.raises(Refused, match="a flat 3D video"):
+        probe(mkv, **SMALL)
 
 
 def test_an_equirect_lattice_mesh_rectifies_like_its_equi_twin(render, tmp_path):

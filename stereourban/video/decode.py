@@ -32,11 +32,13 @@ def gray_eyes(frame, rects) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(y[ly:ly + lh, lx:lx + lw]), np.ascontiguousarray(y[ry:ry + rh, rx:rx + rw])
 
 
-def spread_keyframes(path: str, start_s: float, end_s: float, want: int, minimum: int) -> Iterator:
+def spread_keyframes(path: str, start_s: float, end_s: float, want: int, minimum: int, step_s: float = 0.25) -> Iterator:
     """Up to ``want`` keyframes spread over [start_s, end_s), each decoded alone (a demux pass
-    finds them, so no other frame is decoded), topped up by seek-decoded frames when there are
-    fewer than ``minimum``. A generator: the caller can work on one frame while the next decodes.
-    An undecodable stretch is skipped (a full pass reports it)."""
+    finds them, so no other frame is decoded). When there are fewer than ``minimum``, frames
+    ``step_s`` apart just after each keyframe top them up: decoding forward from a keyframe a few
+    frames costs little, where a seek to an arbitrary time decodes a whole group of pictures (5 s
+    of a YouTube AV1 stream). A generator: the caller can work on one frame while the next
+    decodes. An undecodable stretch is skipped (a full pass reports it)."""
     import av
 
     with av.open(path) as c:
@@ -53,20 +55,20 @@ def spread_keyframes(path: str, start_s: float, end_s: float, want: int, minimum
                 keys.append(t)
     if len(keys) > want:
         keys = [keys[int(i)] for i in np.linspace(0, len(keys) - 1, want)]
-    times = list(keys)
-    if len(times) < minimum:
-        times += [t for t in np.linspace(start_s, end_s, minimum + 2)[1:-1] if min((abs(t - k) for k in keys), default=1) > 0.05]
-    have = set()
+    starts = keys or [start_s]  # no keyframe inside: decode forward from the clip's start
+    per_key = max(1, -(-minimum // len(starts)))  # frames taken at (and after) each start
     with av.open(path) as c:
         s = c.streams.video[0]
-        for t in sorted(times):
-            c.seek(int(t / s.time_base), stream=s, backward=True)
+        for k in starts:
+            times = [k + j * step_s for j in range(per_key) if k + j * step_s < end_s]
+            c.seek(int(k / s.time_base), stream=s, backward=True)
             try:
                 for f in c.decode(s):
-                    if f.time is not None and f.time >= t - 1e-3:
-                        if round(f.time, 3) not in have:
-                            have.add(round(f.time, 3))
-                            yield f
+                    if f.time is None or f.time < times[0] - 1e-3:
+                        continue
+                    yield f
+                    times = [t for t in times if t > f.time + 1e-3]
+                    if not times:
                         break
             except av.error.FFmpegError:
                 continue

@@ -1,0 +1,1 @@
+"""Exports of a workspace into the files other tools read (``stereourban export``)."""
