@@ -125,7 +125,7 @@ class Stage:
     - ``finalize(sources, ctx) -> str``: whole-dataset work after the items (also when all were
       skipped), e.g. packing shards; a line for the summary. ``ItemFailed`` counts as one failure.
     - ``summary(figures) -> list[str]``: the ``key=value`` words ``inspect`` shows for an item.
-    - ``outputs``: what it writes, for people (README, ``stereourban stages``).
+    - ``outputs``: what it writes, for people (the README's diagram: ``Graph.diagram()``).
     """
 
     name: str

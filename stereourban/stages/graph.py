@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import field, make_dataclass
-from typing import Any
 
 from ..config import setting
 from .base import RayResources, Stage
@@ -73,9 +72,6 @@ class Graph:
         for c in (ray_cls, executor_cls, cls):
             c.__module__ = module
         return cls, executor_cls, ray_cls
-
-    def resources(self, cfg: Any, stage: Stage) -> RayResources:
-        return getattr(cfg.executor.ray, stage.name, None) or cfg.executor.ray.default
 
     def diagram(self) -> str:
         """The graph as text (README "Architecture" shows it; a test keeps the two equal)."""
