@@ -169,13 +169,15 @@ def first_clip(media: str, clip_s: float | None = None):
     return p, plans[0]
 
 
-def rectify_first_clip(media: str, out_dir: Path, clip_s: float | None = None, codec: str = "h264") -> dict:
+def rectify_first_clip(media: str, out_dir: Path, clip_s: float | None = None, codec: str = "h264",
+                       probed=None) -> dict:
     """The rectify stage's own function on that clip, with the default config (but ``codec``);
-    its figures."""
+    its figures. ``probed``: (probe record, plan) from ``first_clip``, when it was made already
+    (the stage reads probe.json: probing is never part of its time)."""
     from stereourban.stages.rectify import RectifyConfig
     from stereourban.stages.rectify import rectify_clip
 
-    p, plan = first_clip(media, clip_s)
+    p, plan = probed or first_clip(media, clip_s)
     return rectify_clip(media, p, plan, RectifyConfig(codec=codec), Path(out_dir), 0.063, False)
 
 
@@ -184,6 +186,7 @@ import json, sys, tempfile, time
 from pathlib import Path
 from benchmarks import peak_rss_mb
 from benchmarks.rectify import _decode_only, first_clip, rectify_first_clip
+import stereourban.stages.rectify  # imported before the clock starts, like the probe below
 media, clip_s, what = sys.argv[1], float(sys.argv[2]) or None, sys.argv[3]
 p, plan = first_clip(media, clip_s)
 figs = None
@@ -191,8 +194,8 @@ with tempfile.TemporaryDirectory() as d:
     t0 = time.perf_counter()
     if what == "decode":
         _decode_only(media, plan.start_s, plan.end_s)
-    else:
-        figs = rectify_first_clip(media, Path(d), clip_s, what)
+    else:  # the probe record made above: the stage reads probe.json, it never probes
+        figs = rectify_first_clip(media, Path(d), clip_s, what, (p, plan))
     wall = time.perf_counter() - t0
 print(json.dumps({"s": wall, "figures": figs, "peak_rss_mb": peak_rss_mb()}))
 """
