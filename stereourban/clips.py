@@ -27,8 +27,6 @@ import numpy as np
 
 from .workspace import ClipFiles
 
-VIDEO_NAMES = ClipFiles.VIDEOS  # rectify.codec -> file
-
 
 @dataclass
 class RectifiedClip:
@@ -37,10 +35,10 @@ class RectifiedClip:
     @property
     def video(self) -> Path:
         """The clip's video, whichever codec wrote it (the default's name if none exists yet)."""
-        for name in VIDEO_NAMES.values():
+        for name in ClipFiles.VIDEOS.values():  # rectify.codec -> file
             if (self.root / name).is_file():
                 return self.root / name
-        return self.root / VIDEO_NAMES["h264"]
+        return self.root / ClipFiles.VIDEOS["h264"]
 
     @property
     def calib(self) -> dict:
