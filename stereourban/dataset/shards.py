@@ -37,12 +37,12 @@ RECORD = "_dataset.json"
 SPLITS = ("train", "val", "test")
 
 
-def write_part(path: Path, rows: list[dict[str, Any]], compression_level: int = 3) -> str:
-    """Write one clip's rows atomically; returns the file's sha256 (its identity for packing)."""
+def write_part(path: Path, rows: list[dict[str, Any]], compression_level: int = 3) -> None:
+    """Write one clip's rows atomically (its sha256, its identity for packing, goes into the
+    shard stage's outputs record: ``Stage.digest``)."""
     table = pa.Table.from_pylist(rows, schema=PART_SCHEMA)
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd", compression_level=compression_level)
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def split_of(video_id: str, fractions: tuple[float, float, float], seed: int, val_videos: Iterable[str] = (),

@@ -225,7 +225,7 @@ def run(task: Task, ctx: StageContext) -> Outcome:
         refused = [r["reason"] for r in recs if not r["keep"]]
         why = refused[0] if refused else f"kept windows form no span of {cfg.min_span_s:g} s"
         raise Filtered(f"no walking span kept ({figures['windows_kept']}/{len(recs)} windows): {why}", figures)
-    scores = [ClipFiles.score(clip.root, n) for n in cfg.scorers if ClipFiles.score(clip.root, n).is_file()]
+    scores = [p for p in (ClipFiles.score(clip.root, n) for n in cfg.scorers) if p.is_file()]
     return Outcome(figures=figures, outputs=[out, *scores])
 
 
