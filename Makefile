@@ -36,7 +36,15 @@ stages: $(STAMP)
 	$(BIN)/stereourban run --manifest $(MANIFEST) --workspace $(WORKSPACE) --config $(CONFIG) --jobs $(JOBS)
 	$(BIN)/stereourban inspect --workspace $(WORKSPACE)
 
-test: $(RAY_STAMP)
+# lerobot reads our LeRobot export in the tests. Its releases pin torch<2.11 (a multi-GB CUDA build
+# here), so it goes in without its dependencies beside torch 2.13 (CPU); what its dataset code
+# imports comes with the dev extra (datasets, accelerate). README "Release and exchange".
+LEROBOT_STAMP := $(VENV)/.installed-lerobot
+$(LEROBOT_STAMP): $(RAY_STAMP)
+	$(BIN)/python -m pip install -q --no-deps -c requirements.lock lerobot==0.4.4
+	touch $(LEROBOT_STAMP)
+
+test: $(RAY_STAMP) $(LEROBOT_STAMP)
 	$(BIN)/python -m pytest -q tests
 
 # `make bench ONLY=rectify,odometry` re-runs those sections and keeps the rest of the report

@@ -252,20 +252,72 @@ def evaluate_odometry_cmd(workspace: Path = WorkspaceOpt,
         _fail("nothing to evaluate", 1)
 
 
+EXPORT_FORMATS = ("annotations", "lerobot", "kitti", "opencv", "ros")
+
+
 @app.command("export")
 def export_cmd(workspace: Path = WorkspaceOpt,
-               fmt: str = typer.Option(..., "--format", help="kitti, opencv or ros (per trajectory segment)"),
-               out: Path = typer.Option(..., "--out", help="Folder for OUT/<segment>/...")) -> None:
-    """Trajectories and calibration as KITTI odometry, OpenCV stereo YAML or ROS camera_info files."""
+               fmt: str = typer.Option(..., "--format", help="annotations (everything but pixels, with a dataset "
+                                       "card), lerobot (LeRobot v3.0), kitti, opencv or ros (per trajectory segment)"),
+               out: Path = typer.Option(..., "--out", help="Folder to write (annotations and lerobot: replaced whole)"),
+               quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars.")) -> None:
+    """A workspace in the formats other tools read: an annotations release, LeRobot, KITTI, OpenCV, ROS."""
     from .export.camera_formats import ExportError, export
 
+    if fmt not in EXPORT_FORMATS:
+        _fail(f"unknown format {fmt!r} (choose from {', '.join(EXPORT_FORMATS)})")
     if not workspace.is_dir():
         _fail(f"workspace {workspace} does not exist")
+    ws = Workspace(workspace)
     try:
-        written = export(Workspace(workspace), fmt, out)
+        if fmt == "annotations":
+            from .export.annotations import export_annotations
+
+            rel = export_annotations(ws, out, progress=not quiet)
+            size = sum(f["bytes"] for f in rel["files"].values())
+            typer.echo(f"annotations of {rel['videos']} video(s), {rel['clips']} clip(s), "
+                       f"{sum(rel['counts'].values())} rows in {out} ({size / 1e3:.1f} kB)")
+        elif fmt == "lerobot":
+            from .export.lerobot import export_lerobot
+
+            info = export_lerobot(ws, out, progress=not quiet)
+            typer.echo(f"LeRobot v3.0 dataset: {info['total_episodes']} episode(s), {info['total_frames']} frames "
+                       f"at {info['fps']} fps in {out}")
+        else:
+            written = export(ws, fmt, out)
+            typer.echo(f"{len(written)} file(s) in {out}")
     except ExportError as e:
         _fail(str(e))
-    typer.echo(f"{len(written)} file(s) in {out}")
+
+
+@app.command("rehydrate")
+def rehydrate_cmd(annotations: Path = typer.Option(..., "--annotations", help="An annotations release folder"),
+                  workspace: Path = WorkspaceOpt, jobs: Optional[int] = typer.Option(None, "--jobs", "-j"),
+                  executor: Optional[str] = typer.Option(None, "--executor", help="local or ray"),
+                  quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+                  as_json: bool = typer.Option(False, "--json", help="Print the per-video report as JSON.")) -> None:
+    """Rebuild a workspace from an annotations release: download each source again, check it is the
+    released video, rebuild clips, pairs and shards with the released calibration, poses and labels."""
+    from .rehydrate import ReleaseError, rehydrate
+
+    try:
+        if executor is not None:
+            _check_executor(executor, "--executor")
+        report = rehydrate(annotations, workspace, jobs=jobs or 1, progress=not quiet, executor=executor or "local",
+                           echo=lambda m: typer.echo(m, err=True))
+    except (ReleaseError, ConfigError) as e:
+        _fail(str(e))
+    bad = {v: r for v, r in report["videos"].items() if r["status"] != "done"}
+    if as_json:
+        typer.echo(json.dumps(report, indent=2))
+    else:
+        for v, r in report["videos"].items():
+            typer.echo(f"{v}: {r['status']}" + (f" at {r['stage']}: {r['reason']}" if r["status"] != "done" else
+                                               f" ({len(r['clips'])} clip(s))"))
+    if bad:
+        typer.echo(f"{len(bad)} of {len(report['videos'])} video(s) not rebuilt; see {workspace / 'rehydrate.json'}",
+                   err=True)
+        raise typer.Exit(1)
 
 
 @app.command("inspect")
@@ -278,10 +330,12 @@ def inspect_cmd(workspace: Optional[Path] = typer.Option(None, "--workspace", "-
                 as_json: bool = typer.Option(False, "--json", help="One JSON object on stdout.")) -> None:
     """Per video and clip: each stage's status, reason and key figures (or, with --shards, what the shards hold)."""
     if shards is not None:
+        from .dataset.card import write_shards_card
         from .dataset.report import contact_sheet, print_shards_report, shards_report
 
         try:
             rep = shards_report(shards)
+            rep["card"] = str(write_shards_card(shards))  # README.md: the folder as a Hugging Face dataset
             if sum(rep["rows"].values()):
                 rep["contact_sheet"] = str(contact_sheet(shards, sheet or shards.parent / "contact_sheet.png", samples))
         except (FileNotFoundError, ValueError) as e:
@@ -292,6 +346,7 @@ def inspect_cmd(workspace: Optional[Path] = typer.Option(None, "--workspace", "-
             print_shards_report(rep)
             if rep.get("contact_sheet"):
                 typer.echo(f"contact sheet: {rep['contact_sheet']}")
+            typer.echo(f"dataset card: {rep['card']}")
         return
     if workspace is None:
         _fail("give --workspace W (or --shards DIR)")

@@ -20,6 +20,7 @@ folder and ``os.replace`` it into place, so a killed run never leaves a file a r
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import shutil
@@ -116,6 +117,15 @@ def _json_default(o: Any) -> Any:
     if isinstance(o, Path):
         return str(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
+    """The sha256 of a file, read in 4 MiB pieces (sources are GBs)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
 
 
 def read_json(path: Path) -> Any:
@@ -223,6 +233,21 @@ class Workspace:
 
     def shards_dir(self) -> Path:
         return self.root / "shards"
+
+    # --- a rehydrated workspace: what its release says each clip is (rectify and shard follow it)
+    def release_dir(self) -> Path:
+        return self.root / "release"
+
+    def released_clips(self, video_id: str) -> list[Path]:
+        """The release's clip records of a video (``release/clips/<video_id>/<clip_id>.json``), in clip order."""
+        return sorted((self.release_dir() / "clips" / video_id).glob("*.json"))
+
+    def released_rows(self, clip_id: str) -> Path:
+        return self.release_dir() / "rows" / f"{clip_id}.parquet"
+
+    @property
+    def rehydrate_report_path(self) -> Path:
+        return self.root / "rehydrate.json"
 
     def log_path(self, stage: str, item: str) -> Path:
         return self.root / "logs" / stage / f"{item}.log"

@@ -44,9 +44,26 @@ def write_tum(path: str | Path, timestamps: np.ndarray, poses: np.ndarray) -> No
     """Write (N,) timestamps and (N, 4, 4) camera-to-world poses as a TUM file, atomically."""
     poses = np.asarray(poses, float)
     q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()  # x, y, z, w
-    lines = [f"{t:.6f} {p[0, 3]:.6f} {p[1, 3]:.6f} {p[2, 3]:.6f} {a[0]:.9f} {a[1]:.9f} {a[2]:.9f} {a[3]:.9f}"
-             for t, p, a in zip(timestamps, poses, q)]
-    atomic_write_text(Path(path), "# timestamp tx ty tz qx qy qz qw\n" + "\n".join(lines) + "\n")
+    atomic_write_text(Path(path), tum_text(np.column_stack([timestamps, poses[:, :3, 3], q])))
+
+
+TUM_COLUMNS = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
+
+
+def tum_text(rows: np.ndarray) -> str:
+    """A TUM file's text from (N, 8) rows of ``TUM_COLUMNS``. The fixed decimals make it a round
+    trip: ``tum_text(read_tum_rows(f))`` is ``f``'s text (a release restores trajectories byte for byte)."""
+    lines = [f"{r[0]:.6f} {r[1]:.6f} {r[2]:.6f} {r[3]:.6f} {r[4]:.9f} {r[5]:.9f} {r[6]:.9f} {r[7]:.9f}" for r in rows]
+    return "# " + " ".join(TUM_COLUMNS) + "\n" + "\n".join(lines) + "\n"
+
+
+def read_tum_rows(path: str | Path) -> np.ndarray:
+    """A TUM file's numbers as written, (N, 8) rows of ``TUM_COLUMNS`` (no rotation conversion)."""
+    rows = [[float(v) for v in ln.split()] for ln in Path(path).read_text().splitlines()
+            if ln.strip() and not ln.lstrip().startswith("#")]
+    if any(len(r) != 8 for r in rows):
+        raise ValueError(f"{path}: a TUM line must hold 8 numbers")
+    return np.asarray(rows, float).reshape(-1, 8)
 
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:

@@ -9,7 +9,6 @@ driver writes the ledger and the outputs record.
 
 from __future__ import annotations
 
-import hashlib
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -19,7 +18,7 @@ from typing import Any, Callable
 from ..config import validate
 from ..ledger import DONE, FAILED, FILTERED, Entry
 from ..manifest import Source
-from ..workspace import Workspace
+from ..workspace import Workspace, file_sha256
 
 
 @dataclass
@@ -197,7 +196,7 @@ def _describe_outputs(paths: list[Path], ws: Workspace, digest: bool) -> dict[st
         for f in files:
             rec: dict[str, Any] = {"bytes": f.stat().st_size}
             if digest:
-                rec["sha256"] = hashlib.sha256(f.read_bytes()).hexdigest()
+                rec["sha256"] = file_sha256(f)
             out[ws.relative(f)] = rec
     return out
 

@@ -41,6 +41,8 @@ class DownloadConfig:
     audio: bool = False  # video only unless asked: the pipeline never uses sound
     player_clients: list[str] = field(default_factory=lambda: ["android_vr"])  # YouTube: stereo VR180 formats
     format: str = ""  # a full yt-dlp format spec overrides the default selection
+    # video_id -> yt-dlp format id tried before the default selection (rehydrate: the released ones)
+    formats: dict[str, str] = field(default_factory=dict)
     rate_limit: str = ""  # e.g. "5M" (bytes/s); empty = unlimited
     cookies_file: str = ""
     proxy: str = ""
@@ -78,11 +80,16 @@ def _stamp(path: Path) -> list[int] | None:
     return [st.st_size, st.st_mtime_ns]
 
 
-def format_selector(cfg: DownloadConfig):
-    """A yt-dlp format selector (callable form): stereo first, then resolution, then bitrate."""
+def format_selector(cfg: DownloadConfig, prefer: str = ""):
+    """A yt-dlp format selector (callable form): the ``prefer`` format id when the site still offers
+    it, else stereo first, then resolution, then bitrate."""
 
     def select(ctx: dict[str, Any]):
         formats = ctx.get("formats") or []
+        same = [f for f in formats if prefer and str(f.get("format_id")) == prefer]
+        if same:
+            yield same[0]
+            return
         # vcodec None means unknown (e.g. a direct file link), 'none' means audio only
         videos = [f for f in formats if f.get("vcodec") != "none" and (f.get("height") or 0) <= cfg.max_height]
         if not videos:
@@ -116,9 +123,9 @@ class _QuietLogger:
     info = warning = error = debug
 
 
-def ydl_options(cfg: DownloadConfig, staging: Path, hooks: list) -> dict[str, Any]:
+def ydl_options(cfg: DownloadConfig, staging: Path, hooks: list, video_id: str = "") -> dict[str, Any]:
     opts: dict[str, Any] = {
-        "format": cfg.format or format_selector(cfg),
+        "format": cfg.format or format_selector(cfg, cfg.formats.get(video_id, "")),
         "outtmpl": {"default": str(staging / "media.%(ext)s")},
         "continuedl": True,  # resume .part files
         "retries": 1,  # our own loop does back-off across attempts
@@ -183,7 +190,7 @@ def _fetch_url(src: Source, cfg: DownloadConfig, ws: Workspace, progress: bool) 
     for attempt in range(1, max(1, cfg.retries) + 1):
         hook = _Progress(src.video_id, progress)
         try:
-            with yt_dlp.YoutubeDL(ydl_options(cfg, staging, [hook])) as ydl:
+            with yt_dlp.YoutubeDL(ydl_options(cfg, staging, [hook], src.video_id)) as ydl:
                 info = ydl.extract_info(src.url, download=True)
                 info = ydl.sanitize_info(info)
             break

@@ -2,6 +2,9 @@
 
 Per clip (default 60 s, within the manifest's start_s/end_s):
 
+A rehydrated workspace (``stereourban rehydrate``) takes its clips (spans, sampled frames) and
+each clip's lens rotation from the release (``W/release/clips/``) instead of planning and fitting them.
+
 1. Misalignment: decode a few of the clip's keyframes, each alone (cheap: no full decode),
    match the eyes by sub-pixel Lucas-Kanade, fit the right lens's rotation to the epipolar
    geometry (``geometry/rectify.py``). More frames are seek-decoded if the clip has few keyframes.
@@ -160,8 +163,10 @@ def _estimate(media: str, plan: ClipPlan, cfg, eyes) -> tuple[np.ndarray, dict]:
                    "inliers": mis.inliers, "frames": len(found), "epipolar_residual_deg": round(mis.residual_deg_median, 5)}
 
 
-def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline_m: float, preview: bool) -> dict:
-    """Rectify one clip into ``out_dir`` (a fresh folder). Returns the clip's figures."""
+def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline_m: float, preview: bool,
+                 released: dict | None = None) -> dict:
+    """Rectify one clip into ``out_dir`` (a fresh folder). Returns the clip's figures. ``released``:
+    the clip's calibration from an annotations release (its lens rotation is used, not estimated)."""
     import av
 
     from ..video.io import Background
@@ -175,8 +180,12 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
                          f"fit in the eye's {left.describe()} field of view")
     t0 = time.perf_counter()
 
-    # 1. the misalignment
-    R, mis_fig = _estimate(media, plan, cfg, eyes)
+    # 1. the misalignment (a rehydrated clip takes the release's: its poses were estimated with it)
+    if released is not None:
+        R = np.asarray(released["R_right_in_left"], float)
+        mis_fig = dict(released.get("misalignment") or {}, from_release=True)
+    else:
+        R, mis_fig = _estimate(media, plan, cfg, eyes)
     t_est = time.perf_counter() - t0
 
     # 2. maps: luma at full size, chroma at half size, each straight from the source eye; the
@@ -279,8 +288,13 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     ws, cfg = ctx.workspace, ctx.config.rectify
     src = Source.from_row(task.args["source"])
     probe = read_json(ws.probe_path(src.video_id))
-    plans, notes = plan_clips(src.video_id, probe["duration_s"], probe["fps"], cfg.clip_s, cfg.min_clip_s,
-                              cfg.rate_hz, src.start_s, src.end_s)
+    released = {p.stem: read_json(p) for p in ws.released_clips(src.video_id)}  # a rehydrated workspace
+    if released:
+        plans = [ClipPlan(c, r["start_s"], r["end_s"], r["frame_index"]) for c, r in released.items()]
+        notes = [f"{len(plans)} clip(s) as the release in {ws.release_dir()} has them"]
+    else:
+        plans, notes = plan_clips(src.video_id, probe["duration_s"], probe["fps"], cfg.clip_s, cfg.min_clip_s,
+                                  cfg.rate_hz, src.start_s, src.end_s)
     if not plans:
         raise Filtered("; ".join(notes))
     baseline = src.baseline_m or DEFAULT_BASELINE_M
@@ -290,7 +304,7 @@ def run(task: Task, ctx: StageContext) -> Outcome:
         try:
             with atomic_dir(final) as tmp:
                 figs = rectify_clip(str(ws.media_path(src.video_id)), probe, plan, cfg, tmp, baseline,
-                                    ctx.config.rectify.preview)
+                                    ctx.config.rectify.preview, released.get(plan.clip_id, {}).get("calib"))
             children.append((plan.clip_id, DONE, "", figs))
             done.append(plan.clip_id)
         except ItemFailed as e:

@@ -2,7 +2,9 @@
 
 Per clip (a task): every trajectory segment gets a gravity 'up' and its label rows
 (``dataset/rows.py``: context images, depth, tracks, people, waypoints, sub-goal, arrival,
-scenario tags; the columns of ``dataset/schema.py``). The rows go to ``W/samples/<clip_id>.parquet``.
+scenario tags; the columns of ``dataset/schema.py``). The rows go to ``W/samples/<clip_id>.parquet``. In a rehydrated workspace
+the label columns are then taken from the release (``release.apply_labels``; the figures count
+the rows whose rebuilt labels differed).
 
 After the clips (``finalize``): every part is assigned its video's split and the parts are
 packed into ``W/shards/`` (dataset/shards.py) with ``_dataset.json``: schema (version, dims,
@@ -18,6 +20,8 @@ import json
 import time
 from dataclasses import dataclass, field
 
+import pyarrow.parquet as pq
+
 from ..clips import RectifiedClip
 from ..config import ConfigError, setting
 from ..dataset.depth import DepthSettings
@@ -30,6 +34,7 @@ from ..filters.decision import FilterDecision
 from ..geometry.poses import read_tum
 from ..ledger import DONE, Ledger
 from ..manifest import Source
+from ..release import ReleaseError, apply_labels
 from .base import Filtered, ItemFailed, Outcome, Stage, StageContext, Task
 
 
@@ -86,6 +91,13 @@ def run(task: Task, ctx: StageContext) -> Outcome:
                           FilterDecision.load(fj) if fj.is_file() else None, timer)
     except RowsError as e:
         raise ItemFailed(str(e)) from None
+    relabelled = None
+    released = ws.released_rows(task.item)
+    if released.is_file():  # a rehydrated clip: the labels are the release's, byte for byte
+        try:
+            relabelled = apply_labels(rows, pq.read_table(released).to_pylist(), str(released))
+        except ReleaseError as e:
+            raise ItemFailed(str(e)) from None
     seconds = time.perf_counter() - t0
     out = ws.part_path(task.item)
     if not rows:
@@ -97,6 +109,8 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     figures = {"rows": len(rows), "bytes": out.stat().st_size,
                "scenarios": {k: v for k, v in tags.items() if v}, "arrived": sum(r["arrived"] for r in rows),
                "seconds": {k: round(v, 3) for k, v in timer.s.items()}, "rows_per_s": round(len(rows) / seconds, 2)}
+    if relabelled is not None:
+        figures["release_rows_recomputed_differently"] = relabelled
     return Outcome(figures=figures, outputs=[out])
 
 
@@ -112,8 +126,6 @@ def _pack_key(cfg: ShardConfig, parts: list[tuple[str, str, str]], record: dict)
 
 def finalize(sources: list[Source], ctx: StageContext) -> str:
     """Pack every finished part into ``W/shards`` (skipped when nothing changed)."""
-    import pyarrow.parquet as pq
-
     ws, cfg = ctx.workspace, ctx.config.shard
     by_video = {s.video_id: s for s in sources}
     with Ledger(ws.ledger_path) as led:
