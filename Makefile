@@ -44,7 +44,17 @@ $(LEROBOT_STAMP): $(RAY_STAMP)
 	$(BIN)/python -m pip install -q --no-deps -c requirements.lock lerobot==0.4.4
 	touch $(LEROBOT_STAMP)
 
-test: $(RAY_STAMP) $(LEROBOT_STAMP)
+# the report's browser test drives Debian's Chromium through Playwright (README "Report"); it is
+# installed when missing and this can (root and apt-get), else that test is skipped with the reason
+BROWSER_STAMP := $(VENV)/.installed-chromium
+$(BROWSER_STAMP): $(STAMP)
+	@command -v chromium >/dev/null || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
+	  { DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends chromium >/dev/null 2>&1 || \
+	    { apt-get update -q >/dev/null 2>&1 && DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends chromium >/dev/null 2>&1; }; }; } || \
+	  echo "chromium not installed: the report's browser test will be skipped"
+	touch $(BROWSER_STAMP)
+
+test: $(RAY_STAMP) $(LEROBOT_STAMP) $(BROWSER_STAMP)
 	$(BIN)/python -m pytest -q tests
 
 # `make bench ONLY=rectify,odometry` re-runs those sections and keeps the rest of the report

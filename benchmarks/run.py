@@ -93,7 +93,7 @@ def bench_decode_and_probe(video: Path) -> dict:
             "probe_s": round(pr, 2), "probe_over_decode": round(pr / decode, 3)}
 
 
-SECTIONS = ("rectify", "real_sources", "odometry", "shards", "scale_out", "policy", "synth")
+SECTIONS = ("rectify", "real_sources", "odometry", "shards", "scale_out", "policy", "synth", "report")
 
 
 def main() -> None:
@@ -172,6 +172,10 @@ def main() -> None:
         report["policy"] = pb.bench()
     if want("synth"):
         report["synth_render"] = bench_render()
+    if want("report"):
+        from benchmarks import report as rpb
+
+        report["report"] = rpb.bench()  # needs `make stages`
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
     lines: list[str] = []
@@ -180,6 +184,10 @@ def main() -> None:
         print(line)
         lines.append(line)
 
+    if report.get("report"):
+        r = report["report"]
+        say(f"report: {r['report_s']} s for {r['clips']} clips = {100 * r['share_of_stage_time']:.1f} % of the run's "
+            f"stage time ({r['stage_wall_s']} s); a re-run {r['rerun_s']} s, {r['rerun_built']} pages rebuilt")
     for e in report.get("rectify_per_eye", []) + report.get("rectify_per_eye_yuv420p", []):
         say(f"rectify {e['eye']} -> {e['view']}: ours {e['ours_ms']} ms/eye, v360 {e['v360_ms']} ms "
               f"({e['speedup_vs_v360']}x), py360convert {e['py360convert_ms']} ms ({e['speedup_vs_py360convert']}x)")

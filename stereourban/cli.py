@@ -320,6 +320,20 @@ def rehydrate_cmd(annotations: Path = typer.Option(..., "--annotations", help="A
         raise typer.Exit(1)
 
 
+@app.command("report")
+def report_cmd(workspace: Path = WorkspaceOpt,
+               out: Optional[Path] = typer.Option(None, "--out", help="Folder of the site (default W/report)"),
+               quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar.")) -> None:
+    """A static HTML report of the workspace: every video and clip, its decisions, overlay videos and plots."""
+    from .report import build_report
+
+    if not workspace.is_dir():
+        _fail(f"workspace {workspace} does not exist")
+    rep = build_report(Workspace(workspace), out, progress=not quiet)
+    typer.echo(f"report: {rep['clips_built']} clip page(s) built, {rep['clips_skipped']} up to date, "
+               f"{rep['seconds']:.1f} s: {Path(rep['out']) / 'index.html'}")
+
+
 @app.command("inspect")
 def inspect_cmd(workspace: Optional[Path] = typer.Option(None, "--workspace", "-w", help="A workspace to report on."),
                 shards: Optional[Path] = typer.Option(None, "--shards", help="A shard folder: counts, scenario mix "

@@ -57,3 +57,37 @@ def render(synth_dir):
         return cache[name]
 
     return _render
+
+
+@pytest.fixture(scope="session")
+def built(tmp_path_factory, render):
+    """Two videos served on 127.0.0.1, built through yt-dlp into a workspace (walk: train, walk2:
+    test), and its annotations release (tests of the release, the exports and the report)."""
+    import shutil
+
+    from httpserver import MediaServer
+    from stereourban.executor import run_stage
+    from stereourban.export.annotations import export_annotations
+    from stereourban.manifest import Source
+    from stereourban.pipeline import dump_config
+    from stereourban.stages import shard
+    from test_odometry import pipeline
+    from test_shard import shard_ctx
+
+    mp4 = render("o-walk", preset="walk", eye_width=960, eye_height=960, seconds=6.0, gop_s=1.0)  # as test_shard
+    root = tmp_path_factory.mktemp("release")
+    www = root / "www"
+    www.mkdir()
+    for v in ("walk", "walk2"):
+        shutil.copyfile(mp4, www / f"{v}.mp4")
+    with MediaServer(www) as srv:
+        ctx = shard_ctx(root / "ws")
+        ctx.config.shard.splits, ctx.config.shard.test_videos = [1.0, 0.0, 0.0], ["walk2"]
+        ctx.workspace.config_path.write_text(dump_config(ctx.config))  # what the CLI saves next to the outputs
+        sources = [Source(v, f"{srv.url}/{v}.mp4", title=f"a walk ({v})", license="CC-BY-4.0") for v in ("walk", "walk2")]
+        pipeline(ctx, sources)
+        summary = run_stage(shard.STAGE, sources, ctx, progress=False)
+        assert summary.done == 2, summary.failures
+        rel = root / "rel"
+        export_annotations(ctx.workspace, rel)
+        yield {"root": root, "www": www, "srv": srv, "ctx": ctx, "ws": ctx.workspace, "rel": rel, "mp4": mp4}

@@ -18,9 +18,7 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from httpserver import MediaServer
 from stereourban.cli import app
-from stereourban.executor import run_stage
 from stereourban.export.annotations import export_annotations
 from stereourban.export.camera_formats import ExportError
 from stereourban.export.lerobot import export_lerobot
@@ -28,12 +26,9 @@ from stereourban.geometry.poses import read_tum_rows
 from stereourban.manifest import Source
 from stereourban.rehydrate import rehydrate
 from stereourban.release import LABEL_COLUMNS, ReleaseError
-from stereourban.stages import shard
 from stereourban.synth.encode import SourceWriter
 from stereourban.video import spherical
 from stereourban.workspace import Workspace, file_sha256
-from test_odometry import pipeline
-from test_shard import shard_ctx
 
 HERE = Path(__file__).parent
 VIDEOS = ("walk", "walk2")
@@ -53,31 +48,6 @@ def _ipc(t: pa.Table) -> bytes:
     with pa.ipc.new_stream(sink, t.schema) as w:
         w.write_table(t.combine_chunks())
     return sink.getvalue().to_pybytes()
-
-
-@pytest.fixture(scope="module")
-def built(tmp_path_factory, render):
-    """Two videos served on 127.0.0.1, built through yt-dlp (walk: train, walk2: test), and their release."""
-    mp4 = render("o-walk", preset="walk", eye_width=960, eye_height=960, seconds=6.0, gop_s=1.0)  # as test_shard
-    root = tmp_path_factory.mktemp("release")
-    www = root / "www"
-    www.mkdir()
-    for v in VIDEOS:
-        shutil.copyfile(mp4, www / f"{v}.mp4")
-    with MediaServer(www) as srv:
-        ctx = shard_ctx(root / "ws")
-        ctx.config.shard.splits, ctx.config.shard.test_videos = [1.0, 0.0, 0.0], ["walk2"]
-        (root / "ws").mkdir(exist_ok=True)
-        from stereourban.pipeline import dump_config
-
-        ctx.workspace.config_path.write_text(dump_config(ctx.config))  # what the CLI saves next to the outputs
-        sources = _sources(srv.url)
-        pipeline(ctx, sources)
-        summary = run_stage(shard.STAGE, sources, ctx, progress=False)
-        assert summary.done == 2, summary.failures
-        rel = root / "rel"
-        export_annotations(ctx.workspace, rel)
-        yield {"root": root, "www": www, "srv": srv, "ctx": ctx, "ws": ctx.workspace, "rel": rel, "mp4": mp4}
 
 
 def test_the_release_holds_everything_but_pixels_and_is_small(built):

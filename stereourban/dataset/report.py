@@ -98,7 +98,7 @@ def contact_sheet(shards_dir: str | Path, out_png: str | Path, n: int = 8, split
             picked = [i - seen for i in range(seen, seen + rows_in) if i in want]
             if picked:
                 t = pf.read_row_group(g, columns=cols_needed)
-                tiles += [_tile({c: t[c][i].as_py() for c in cols_needed}) for i in picked]
+                tiles += [draw_row({c: t[c][i].as_py() for c in cols_needed}) for i in picked]
             seen += rows_in
     h, w = tiles[0].shape[:2]
     rows = (len(tiles) + cols - 1) // cols
@@ -112,7 +112,8 @@ def contact_sheet(shards_dir: str | Path, out_png: str | Path, n: int = 8, split
     return out_png
 
 
-def _tile(row: dict) -> np.ndarray:
+def draw_row(row: dict) -> np.ndarray:
+    """The row's left view with its context positions, waypoints, sub-goal and tags drawn on it."""
     img = decode_jpeg(row["left_jpeg"]).copy()
     fx, fy, cx, cy = row["intrinsics"]
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])

@@ -1,0 +1,96 @@
+"""The HTML report of a built workspace: its pages, its incremental rebuild, and the site opened
+in a real headless Chromium (Debian's package, driven by Playwright)."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from stereourban.cli import app
+from stereourban.report import build_report
+from stereourban.workspace import Workspace
+
+ARTIFACTS = Path(__file__).resolve().parents[1] / "build" / "test-artifacts"
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+
+
+@pytest.fixture(scope="module")
+def site(built, tmp_path_factory):
+    """A copy of the built two-video workspace (the report test touches its files) and its report."""
+    root = tmp_path_factory.mktemp("report") / "ws"
+    shutil.copytree(built["ws"].root, root)
+    ws = Workspace(root)
+    res = CliRunner().invoke(app, ["report", "--workspace", str(root)])
+    assert res.exit_code == 0, res.output
+    return ws, root / "report"
+
+
+def _files(d: Path) -> dict[str, int]:
+    return {str(p.relative_to(d)): p.stat().st_mtime_ns for p in d.rglob("*") if p.is_file()}
+
+
+def test_the_report_lists_every_video_and_clip_with_links_that_exist(site):
+    ws, out = site
+    index = (out / "index.html").read_text()
+    for item in ("walk", "walk2", "walk-c000", "walk2-c000"):
+        assert f">{item}<" in index
+    assert index.count("class=done") >= 2 * 6  # every stage of both videos and clips is done
+    for page in [out / "index.html", out / "shards.html", *out.glob("clips/*/index.html")]:
+        for link in re.findall(r"(?:href|src)='([^']+)'", page.read_text()):
+            assert (page.parent / link).exists(), f"{page}: {link}"
+    clip = out / "clips" / "walk-c000"
+    assert {"overlay.mp4", "trajectory.png", "filter.png", "rectify.png", "thumb.jpg"} <= {p.name for p in clip.iterdir()}
+
+
+def test_a_second_run_writes_nothing_and_a_changed_clip_rebuilds_only_its_page(site):
+    ws, out = site
+    before = _files(out)
+    rep = build_report(ws)
+    assert rep["clips_built"] == 0 and _files(out) == before
+    f = ws.filter_result("walk2-c000")
+    os.utime(f, ns=(f.stat().st_atime_ns, f.stat().st_mtime_ns + 10**9))  # the clip's input changed
+    rep = build_report(ws)
+    after = _files(out)
+    assert rep["clips_built"] == 1
+    changed = {k for k in after if after[k] != before.get(k)}
+    assert changed and all(k.startswith("clips/walk2-c000/") or k == "_state.json" for k in changed), changed
+
+
+@pytest.mark.skipif(not Path(CHROMIUM).is_file(), reason="Debian's chromium is not installed (make test installs it)")
+def test_the_site_in_headless_chromium(site):
+    pytest.importorskip("playwright")
+    from playwright.sync_api import sync_playwright
+
+    ws, out = site
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    errors: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=[
+            "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+            "--disable-component-update", "--disable-sync"])
+        page = browser.new_page(viewport={"width": 1400, "height": 900})
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto((out / "index.html").as_uri())
+        assert page.locator("tr.video").count() == 2 and page.locator("tr.clip").count() == 2
+        statuses = page.locator("tr.video").first.locator("td.done").count()
+        assert statuses == 3  # the video stages (download, probe, rectify), all done
+        page.select_option("#status", "failed")  # the filter hides every row: nothing failed
+        assert page.locator("tr.video:visible").count() == 0
+        page.select_option("#status", "")
+        page.screenshot(path=str(ARTIFACTS / "report-index.png"), full_page=True)
+        page.click("text=walk-c000")
+        page.wait_for_function("document.getElementById('overlay').readyState >= 3", timeout=20_000)
+        duration, expected = page.evaluate(
+            "[document.getElementById('overlay').duration, parseFloat(document.getElementById('overlay').dataset.duration)]")
+        assert abs(duration - expected) < 0.05, (duration, expected)
+        page.screenshot(path=str(ARTIFACTS / "report-clip.png"), full_page=True)
+        page.goto((out / "shards.html").as_uri())
+        page.screenshot(path=str(ARTIFACTS / "report-shards.png"), full_page=True)
+        browser.close()
+    assert not errors, errors
