@@ -152,7 +152,8 @@ def export_annotations(ws: Workspace, out: Path, progress: bool = False) -> dict
             q = pd.read_csv(qp)
             q.insert(0, "clip_id", c)
             tables["quality"] += q.to_dict("records")
-    missing = [c for c in clips if not any(p["clip_id"] == c for p in tables["poses"])]
+    tracked = {p["clip_id"] for p in tables["poses"]}
+    missing = [c for c in clips if c not in tracked]
     if missing:
         raise ExportError(f"{ws.root}: clips {', '.join(missing)} have rows in the shards but no trajectory in "
                           f"{ws.odometry_dir()}: the workspace changed since packing; run `stereourban run` again")
