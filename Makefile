@@ -12,7 +12,7 @@ CONFIG ?= pipelines/sample.toml
 SAMPLE_DIR ?= data/sample-source
 JOBS ?= 2
 
-.PHONY: install stages sample test bench clean lock
+.PHONY: install stages sample corpus test bench clean lock
 
 $(STAMP): pyproject.toml requirements.lock
 	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
@@ -35,6 +35,13 @@ stages: $(STAMP)
 	@if [ "$(MANIFEST)" = "manifests/sample.csv" ]; then $(MAKE) --no-print-directory sample; fi
 	$(BIN)/stereourban run --manifest $(MANIFEST) --workspace $(WORKSPACE) --config $(CONFIG) --jobs $(JOBS)
 	$(BIN)/stereourban inspect --workspace $(WORKSPACE)
+
+# The synthetic training corpus (README "Training corpus"): 18 walks rendered once (cached in
+# data/corpus-source), built like any footage into data/corpus; its shards: data/corpus/shards.
+corpus: $(STAMP)
+	$(BIN)/stereourban corpus --out data/corpus-source --manifest manifests/corpus.csv --jobs $(JOBS)
+	$(BIN)/stereourban run --manifest manifests/corpus.csv --workspace data/corpus --config pipelines/corpus.toml --jobs $(JOBS)
+	$(BIN)/stereourban inspect --workspace data/corpus --shards data/corpus/shards
 
 # lerobot reads our LeRobot export in the tests. Its releases pin torch<2.11 (a multi-GB CUDA build
 # here), so it goes in without its dependencies beside torch 2.13 (CPU); what its dataset code

@@ -93,7 +93,7 @@ def bench_decode_and_probe(video: Path) -> dict:
             "probe_s": round(pr, 2), "probe_over_decode": round(pr / decode, 3)}
 
 
-SECTIONS = ("rectify", "real_sources", "odometry", "shards", "scale_out", "policy", "synth", "report")
+SECTIONS = ("rectify", "real_sources", "odometry", "shards", "scale_out", "policy", "synth", "report", "training")
 
 
 def main() -> None:
@@ -176,6 +176,10 @@ def main() -> None:
         from benchmarks import report as rpb
 
         report["report"] = rpb.bench()  # needs `make stages`
+    if want("training"):
+        from benchmarks import training as tb
+
+        report["training"] = tb.bench()  # needs `make corpus`
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
     lines: list[str] = []
@@ -184,6 +188,30 @@ def main() -> None:
         print(line)
         lines.append(line)
 
+    tr = report.get("training") or {}
+    if tr.get("corpus"):
+        c = tr["corpus"]
+        lab = c.get("labels_vs_ground_truth", {})
+        say(f"corpus: {c['videos']} walks, {c['hours_rendered']} h rendered, rows {c['rows']}; render "
+            f"{c['render_s_per_video']} s/walk (~{c['render_s_total_est']} s), pipeline {c['pipeline_wall_s']} s; labels vs "
+            f"ground truth: ATE {lab.get('ate_pct_mean')} % of the path (max {lab.get('ate_pct_max')}), |scale| "
+            f"{lab.get('abs_scale_error_pct_mean')} % (max {lab.get('abs_scale_error_pct_max')})")
+    if tr.get("speed"):
+        sp = tr["speed"]
+        for k, v in sp["training"].items():
+            say(f"training ({k.replace('_', ' ')}): {v['train_samples_per_s']} samples/s, the step waited on the "
+                f"loader {100 * v['data_wait_share']:.1f} % of the time")
+        say("loader alone: " + ", ".join(f"{x['workers']} workers {x['samples_per_s']} samples/s" for x in sp["loader"]))
+        inf = sp["inference"]
+        say(f"inference {inf['image_size']}: {inf['ms_per_sample_batch1']} ms/sample at batch 1, "
+            f"{inf.get('ms_per_sample_batch32')} at 32; peak {inf['peak_rss_mb']} MB")
+    if tr.get("ablation"):
+        from benchmarks.training import table_lines
+
+        ab = tr["ablation"]
+        say(f"ablation: {ab['steps']} steps x seeds {ab['seeds']}, on the {ab['split']} split (MAOE deg, mean ± std):")
+        for line in table_lines(ab):
+            say(line)
     if report.get("report"):
         r = report["report"]
         say(f"report: {r['report_s']} s for {r['clips']} clips = {100 * r['share_of_stage_time']:.1f} % of the run's "

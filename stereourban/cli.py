@@ -435,6 +435,23 @@ def sample_cmd(out: Path = typer.Option(Path("data/sample-source"), help="Folder
     typer.echo(f"{len(sources)} sample videos in {out}; manifest {manifest}")
 
 
+@app.command("corpus")
+def corpus_cmd(out: Path = typer.Option(Path("data/corpus-source"), help="Folder for the rendered walks"),
+               manifest: Path = typer.Option(Path("manifests/corpus.csv"), help="Manifest to write"),
+               videos: int = typer.Option(18, "--videos", help="Walks (the last 4 are the test split, the 2 before "
+                                          "them val: pipelines/corpus.toml names them)"),
+               seconds: float = typer.Option(50.0, "--seconds"), fps: float = typer.Option(10.0, "--fps"),
+               eye: int = typer.Option(480, "--eye", help="Square eye size, px"),
+               seed: int = typer.Option(0, "--seed"),
+               jobs: int = typer.Option(2, "--jobs", "-j"), quiet: bool = QuietOpt) -> None:
+    """Render the synthetic training corpus once (cached) and write its manifest."""
+    from .synth.corpus import CorpusConfig, build_corpus
+
+    sources = build_corpus(out, manifest, CorpusConfig(videos=videos, seconds=seconds, fps=fps, eye=eye, seed=seed),
+                           jobs=jobs, progress=not quiet)
+    typer.echo(f"{len(sources)} corpus walks in {out}; manifest {manifest}")
+
+
 @app.command("discover")
 def discover_cmd(query: str = typer.Argument(..., help="Search words, e.g. 'VR180 walking tour Tokyo'"),
                  max_results: int = typer.Option(20, "--max", help="Search hits to examine"),

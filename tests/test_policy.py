@@ -13,7 +13,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from policydata import make_shards
+from policydata import corpus_shards, make_shards
 from stereourban.cli import app
 from stereourban.policy import checkpoint
 from stereourban.policy.baselines import constant_velocity, straight_to_goal
@@ -83,7 +83,13 @@ def test_training_reduces_the_loss_and_writes_a_run(trained):
     assert np.mean(train_loss[-5:]) < 0.6 * np.mean(train_loss[:3])
     assert any("val_loss" in r for r in rows)
     assert (run / "loss.png").stat().st_size > 1000 and (run / "model.json").is_file() and (run / "train.toml").is_file()
-    assert res["step"] == 250 and res["checkpoint"].endswith("step-0000250.safetensors")
+    assert res["step"] == 250 and res["last_checkpoint"].endswith("step-0000250.safetensors")
+    # validation chose a checkpoint: the lowest val MAOE of those logged, kept apart, what `evaluate RUN` scores
+    vals = [r for r in rows if "val_loss" in r]
+    best = json.loads((run / "best.json").read_text())
+    assert best["value"] == min(r["val_maoe_deg"] for r in vals) and best["step"] in [r["step"] for r in vals]
+    assert res["checkpoint"].endswith("best.safetensors") and checkpoint.resolve(run).name == "best.safetensors"
+    assert checkpoint.read_meta(checkpoint.resolve(run))["step"] == best["step"]
 
 
 def test_the_trained_policy_beats_constant_velocity_on_turns(trained, shards):
@@ -227,3 +233,23 @@ def test_a_checkpoint_refuses_labels_of_another_geometry_and_split_all_scores_ev
     bad = client.post("/predict", json=req)
     assert bad.status_code == 422 and "trained on labels at 2 Hz" in bad.text
     assert client.post("/predict", json={**req, "rate_hz": 2.0}).status_code == 200
+
+
+def test_on_a_tiny_corpus_validation_loss_falls_and_the_policy_beats_constant_velocity_on_held_out_walks(tmp_path):
+    # the corpus's walks (seed 4: its 2 held-out walks and its val walk turn), labelled from ground truth
+    shards = corpus_shards(tmp_path)
+    from stereourban.dataset.shards import read_dataset
+
+    splits = {s["video_id"]: s["split"] for s in read_dataset(shards)["sources"]}
+    assert sorted(v for v, s in splits.items() if s == "test") == ["corpus-006", "corpus-007"]
+    tc, mc = tiny(150, prior="velocity")  # the CPU recipe's waypoint head: a correction to constant velocity
+    tc.val_every, tc.flip, tc.reduce = 0, 0.5, 4  # validation every epoch; mirror augmentation; 40x30 images
+    res = train(shards, tmp_path / "run", tc, mc, "stereo4dwalker", progress=False)
+    vals = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines() if "val_loss" in x]
+    assert len(vals) >= 10 and all("epoch" in v and "train_loss" in v and "val_maoe_deg" in v for v in vals)
+    assert min(v["val_loss"] for v in vals[-3:]) < 0.8 * vals[0]["val_loss"], [v["val_loss"] for v in vals]
+    ev = evaluate(res["checkpoint"], shards, "test", ["constant-velocity"], device="cpu")
+    pol, cv = ev["policy"], ev["constant-velocity"]
+    assert pol["all"]["count"] == cv["all"]["count"] > 50 and pol["turn"]["count"] > 10
+    for scen in ("all", "turn"):  # held-out walks: no row of them was trained on
+        assert pol[scen]["maoe_deg"] < cv[scen]["maoe_deg"] and pol[scen]["l2_m"] < cv[scen]["l2_m"], (scen, pol, cv)

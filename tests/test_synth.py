@@ -182,3 +182,54 @@ def test_scene_scale_is_metric():
     m = tx.material("brick_red")
     assert 250 < m.texels_per_m < 500  # 512 px photo over 1.4 m
     assert math.isclose(tx.material("asphalt").texels_per_m, 512 / 1.2, rel_tol=1e-6)
+
+
+def test_corpus_layouts_mirror_detour_and_pause_do_what_they_say():
+    import dataclasses
+
+    from stereourban.synth import video as V
+    from stereourban.synth.corpus import CorpusConfig, corpus_configs
+
+    base = SynthConfig(preset="walk", seconds=16.0, fps=5.0, eye_width=96, eye_height=96, seed=3, noise_sigma=0.0,
+                       first_straight_m=10.0, street_half_m=10.0)
+    # mirror: the ground truth is the mirror image (a left turn), and the left eye sees the flipped view
+    _, left, right = trajectory(base)
+    mir = dataclasses.replace(base, mirror=True)
+    _, mleft, mright = trajectory(mir)
+    S = np.diag([-1.0, 1, 1, 1])
+    assert np.allclose(mleft, S @ left @ S)
+    assert mleft[0, 0, 3] == pytest.approx(-6.5, abs=0.03) and mleft[-1, 0, 3] < -8  # starts 1.5 m from the west kerb, turns west
+    assert np.allclose(np.linalg.det(mleft[:, :3, :3]), 1.0)  # proper rotations
+    assert np.allclose(np.linalg.inv(mleft[5]) @ mright[5], V.rig_transform(base))  # the rig is the rig
+    frames = {}
+    for cfg in (base, mir):
+        V._init_worker(dataclasses.asdict(cfg))
+        frames[cfg.mirror] = V._render_frame(40)[0]
+    w = base.eye_width
+    assert np.array_equal(frames[True][:, :w], frames[False][:, :w][:, ::-1])
+    # a detour: the sidestep reaches its offset at the obstacle, which stands on the walker's line
+    det = dataclasses.replace(base, detours=[[5.0, 0.8]])
+    _, dleft, _ = trajectory(det)
+    plan, _ = V._plan(det)
+    s = np.cumsum(np.r_[0, np.linalg.norm(np.diff(left[:, :2, 3], axis=0), axis=1)])
+    at = int(np.argmin(np.abs(s - 5.0)))
+    assert dleft[at, 0, 3] - left[at, 0, 3] == pytest.approx(0.8, abs=0.03)  # 0.8 m to the right (east) of the line
+    box = V.obstacles(plan)[0]
+    assert box.lo[0] < 6.5 < box.hi[0] and box.lo[1] < 2.0 + 5.0 < box.hi[1]
+    assert any(np.allclose(b.lo, box.lo) for b in V.make_scene(det)[0].boxes)
+    # a pause: the walker stands still (and stops bobbing) for its duration
+    pz = dataclasses.replace(base, pauses=[[6.0, 3.0]])
+    t, pleft, _ = trajectory(pz)
+    still = (t > 6.0) & (t < 9.0)
+    steps = np.linalg.norm(np.diff(pleft[:, :2, 3], axis=0), axis=1) * base.fps
+    assert steps[still[1:]].max() < 0.05 and steps[~still[1:]].mean() > 1.0
+    # the corpus: held-out walks are named in pipelines/corpus.toml, as its config says
+    import tomllib
+
+    cc = CorpusConfig()
+    shard = tomllib.loads(open("pipelines/corpus.toml").read())["shard"]
+    assert shard["test_videos"] == [n for n in cc.names() if cc.split_of(n) == "test"]
+    assert shard["val_videos"] == [n for n in cc.names() if cc.split_of(n) == "val"]
+    kinds = [(c.turn_deg, c.mirror, bool(c.detours), bool(c.pauses), c.preset) for c, _ in corpus_configs(cc).values()]
+    assert {k[0] for k in kinds} == {0.0, 90.0} and {k[1] for k in kinds} == {False, True}
+    assert any(k[2] for k in kinds) and any(k[3] for k in kinds) and {k[4] for k in kinds} == {"walk", "crowd"}

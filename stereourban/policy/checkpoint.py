@@ -42,9 +42,12 @@ def read_meta(path: Path) -> dict[str, Any]:
 
 
 def resolve(path: str | Path) -> Path:
-    """A checkpoint file, or a run folder (its latest checkpoint)."""
+    """A checkpoint file, or a run folder: the checkpoint validation chose (``best.safetensors``),
+    else its latest."""
     p = Path(path)
     if p.is_dir():
+        if (p / "checkpoints" / "best.safetensors").is_file():
+            return p / "checkpoints" / "best.safetensors"
         cks = sorted((p / "checkpoints").glob("step-*.safetensors"))
         if not cks:
             raise FileNotFoundError(f"{p}: no checkpoints/step-*.safetensors")

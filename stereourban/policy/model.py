@@ -39,10 +39,17 @@ class PolicyConfig:
     track_layers: int = 1
     dropout: float = 0.0
     pos_scale_m: float = 5.0
+    # none (the paper: the head gives the waypoints), or velocity: the head gives a correction to
+    # constant velocity (k times the last context step), which a small model on a CPU budget
+    # otherwise spends most of its steps learning (README "Training recipe")
+    prior: str = "none"
+    depth_width: int = 0  # depth tokens from maps max-pooled to this width (0: as the shards give them)
 
     def __post_init__(self):
         if not self.stereo:
             self.depth = False
+        if self.prior not in ("none", "velocity"):
+            raise ValueError(f"unknown prior {self.prior!r} (none, velocity)")
 
 
 PRESETS = {
@@ -128,10 +135,14 @@ class DepthTokens(nn.Module):
         self.net = conv_stack(2, [16, width, width])
         self.grid = tuple(cfg.grid)
         self.width = width
+        self.max_width = cfg.depth_width
 
     def forward(self, depth: torch.Tensor) -> torch.Tensor:
         valid = (depth > 0).float()
         inv = torch.where(depth > 0, 1.0 / depth.clamp(min=0.1), torch.zeros_like(depth))
+        k = depth.shape[-1] // self.max_width if self.max_width else 1
+        if k > 1:  # the nearest surface of each k x k block (max of inverse depth): obstacles survive pooling
+            inv, valid = F.max_pool2d(inv, k, ceil_mode=True), F.max_pool2d(valid, k, ceil_mode=True)
         f = F.adaptive_avg_pool2d(self.net(torch.cat([inv, valid], 1)), self.grid)
         return f.flatten(2).transpose(1, 2)
 
@@ -211,6 +222,8 @@ class Policy(nn.Module):
         self.norm = nn.LayerNorm(d)
         self.arrival_head = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, 1))
         self.waypoint_head = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, 2 * cfg.horizon))
+        if cfg.prior == "velocity":  # start at constant velocity exactly: the head learns what differs
+            nn.init.zeros_(self.waypoint_head[-1].weight), nn.init.zeros_(self.waypoint_head[-1].bias)
         self.tokens_per_frame = P
 
     def forward(self, images: torch.Tensor, past: torch.Tensor, target: torch.Tensor,
@@ -238,7 +251,10 @@ class Policy(nn.Module):
         for blk in self.blocks:
             h = blk(h)
         g = self.norm(h[:, -1])  # the updated target token (B, D)
-        wp = self.waypoint_head(g).view(B, cfg.horizon, 2) * cfg.pos_scale_m
+        wp = self.waypoint_head(g).view(B, cfg.horizon, 2) * cfg.pos_scale_m  # (B, H, 2)
+        if cfg.prior == "velocity":
+            k = torch.arange(1, cfg.horizon + 1, device=wp.device, dtype=wp.dtype)
+            wp = wp + k[None, :, None] * (past[:, -1] - past[:, -2])[:, None]
         return wp, self.arrival_head(g).squeeze(-1)
 
 

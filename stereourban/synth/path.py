@@ -12,17 +12,44 @@ from dataclasses import dataclass
 import numpy as np
 
 STEP_HZ = 1.9  # steps per second of a walking adult
+DETOUR_HALF_M = 3.0  # a sidestep eases out and back over this many metres each side of the obstacle
 
 
 @dataclass(frozen=True)
 class PathPlan:
-    """Where the walker goes: start, first straight, a right turn of ``turn_radius``, then straight."""
+    """Where the walker goes: start, first straight, a right turn of ``turn_radius``, then straight;
+    on the way, sidesteps around obstacles and stops (waiting at a kerb)."""
 
     start: tuple[float, float]
     first_straight_m: float
     turn_deg: float  # + = right (towards +x from a northward heading)
     turn_radius_m: float
     standing: bool = False  # stand on the spot and look around instead
+    detours: tuple[tuple[float, float], ...] = ()  # (arc length m, offset m to the right): an obstacle passed
+    pauses: tuple[tuple[float, float], ...] = ()  # (start s, duration s): the walker stands still
+
+
+def detour_offset(plan: PathPlan, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lateral offset (m, + right) of the walker at arc length ``s`` and its derivative d/ds:
+    a raised-cosine sidestep around each obstacle."""
+    d, dd = np.zeros_like(s), np.zeros_like(s)
+    L = DETOUR_HALF_M
+    for sc, off in plan.detours:
+        u = (s - sc) / L
+        inside = np.abs(u) < 1
+        d += np.where(inside, off * 0.5 * (1 + np.cos(math.pi * u)), 0.0)
+        dd += np.where(inside, -off * 0.5 * math.pi / L * np.sin(math.pi * u), 0.0)
+    return d, dd
+
+
+def pace(plan: PathPlan, t: np.ndarray, ease_s: float = 0.7) -> np.ndarray:
+    """0..1 walking pace over time: 1 walking, 0 during each pause, eased in and out."""
+    m = np.ones_like(t)
+    for t0, dur in plan.pauses:
+        a = np.clip((t - (t0 - ease_s)) / ease_s, 0, 1)  # slowing down
+        b = np.clip(((t0 + dur + ease_s) - t) / ease_s, 0, 1)  # starting again
+        m = np.minimum(m, 1 - np.minimum(0.5 - 0.5 * np.cos(math.pi * a), 0.5 - 0.5 * np.cos(math.pi * b)))
+    return m
 
 
 def _smooth_noise(rng: np.random.Generator, t: np.ndarray, amp: float, f_lo: float, f_hi: float, n: int = 5) -> np.ndarray:
@@ -34,7 +61,7 @@ def _smooth_noise(rng: np.random.Generator, t: np.ndarray, amp: float, f_lo: flo
     return out * amp * math.sqrt(2.0 / n)
 
 
-def _centreline(plan: PathPlan, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def centreline(plan: PathPlan, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Arc length s -> x, y, heading (radians clockwise from north)."""
     x0, y0 = plan.start
     s1 = plan.first_straight_m
@@ -85,16 +112,23 @@ def camera_poses(plan: PathPlan, times: np.ndarray, speed: float, height: float,
         psi = yaw
     else:
         # speed varies a little; arc length is its integral
-        v = speed * (1.0 + 0.05 * np.sin(2 * math.pi * 0.17 * t + rng.uniform(0, 6)))
-        s = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))]) if len(t) > 1 else np.zeros_like(t)
-        x, y, psi = _centreline(plan, s)
-        # smooth the heading through the turn entries (people ease into turns)
-        step = 2 * math.pi * STEP_HZ * t
+        m = pace(plan, t)
+        v = speed * (1.0 + 0.05 * np.sin(2 * math.pi * 0.17 * t + rng.uniform(0, 6))) * m
+
+        def integral(f: np.ndarray) -> np.ndarray:
+            return np.concatenate([[0.0], np.cumsum(0.5 * (f[1:] + f[:-1]) * np.diff(t))]) if len(t) > 1 else np.zeros_like(t)
+
+        s = integral(v)
+        x, y, psi = centreline(plan, s)
+        off, doff = detour_offset(plan, s)
+        # the step cycle advances only while walking: a standing walker does not bob
+        step = 2 * math.pi * STEP_HZ * (integral(m) if plan.pauses else t)
         right = np.stack([np.cos(psi), -np.sin(psi)], axis=1)
-        sway = 0.022 * np.sin(step / 2 + 0.3)  # lateral, one cycle per two steps
-        x = x + right[:, 0] * sway
-        y = y + right[:, 1] * sway
-        z = height + 0.022 * np.cos(step) + _smooth_noise(rng, t, 0.004, 0.2, 1.0)  # vertical bob per step
+        sway = 0.022 * np.sin(step / 2 + 0.3) * m  # lateral, one cycle per two steps
+        x = x + right[:, 0] * (sway + off)
+        y = y + right[:, 1] * (sway + off)
+        psi = psi + np.arctan(doff)  # facing along the sidestep
+        z = height + 0.022 * np.cos(step) * m + _smooth_noise(rng, t, 0.004, 0.2, 1.0)  # vertical bob per step
         glance = np.zeros_like(t)
         for tc in rng.uniform(t[0], t[-1], size=max(1, int((t[-1] - t[0]) / 8))) if len(t) > 1 else []:
             glance += math.radians(rng.uniform(-14, 14)) * np.exp(-0.5 * ((t - tc) / 0.6) ** 2)

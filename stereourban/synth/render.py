@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import textures as tx
-from .scene import ROAD_HALF, SIDE_ROAD_HALF, Box, Scene
+from .scene import Box, Scene
 
 SKY_ZENITH = np.array([0.42, 0.6, 0.9], np.float32)
 SKY_HORIZON = np.array([0.86, 0.89, 0.93], np.float32)
@@ -155,13 +155,14 @@ class Renderer:
 
     def _markings(self, out: np.ndarray, gsel: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
         sy = self.scene.side_y
+        road_half, side_road_half = self.scene.road_half, self.scene.side_road_half
         white = np.array([0.92, 0.92, 0.9], np.float32)
-        main_road = np.abs(x) < ROAD_HALF
+        main_road = np.abs(x) < road_half
         dash = main_road & (np.abs(x) < 0.07) & (np.mod(y, 6.0) < 3.0)
         zebra = main_road & (np.abs(y - (sy - 7.5)) < 1.5) & (np.mod(x, 1.0) < 0.5)
-        side_road = (x > ROAD_HALF) & (np.abs(y - sy) < SIDE_ROAD_HALF)
+        side_road = (x > road_half) & (np.abs(y - sy) < side_road_half)
         side_dash = side_road & (np.abs(y - sy) < 0.07) & (np.mod(x, 6.0) < 3.0)
-        kerb = (np.abs(np.abs(x) - ROAD_HALF) < 0.12) & ~side_road
+        kerb = (np.abs(np.abs(x) - road_half) < 0.12) & ~side_road
         m = dash | zebra | side_dash
         out[gsel[m]] = out[gsel[m]] * 0.15 + white * 0.85
         out[gsel[kerb]] *= 0.7

@@ -4,12 +4,12 @@ ground truth records the same config is not rendered again."""
 
 from __future__ import annotations
 
-import dataclasses
 import os
+import time
 from pathlib import Path
 
 from ..manifest import Source, write_manifest
-from .video import RENDERER_VERSION, SynthConfig, load_rig, render_video
+from .video import RENDERER_VERSION, SynthConfig, config_from_rig, load_rig, render_video
 
 # video_id -> config. Square eyes and YouTube's 16:9 layout (non-square eyes) are both here,
 # with a standing clip the filter must drop and a mono upload probe must refuse.
@@ -27,18 +27,34 @@ CAPTIONS = {
 }
 
 
-def build_sample(out_dir: str | Path, manifest: str | Path, jobs: int = 2, progress: bool = True) -> list[Source]:
+def is_rendered(out_dir: Path, video_id: str, cfg: SynthConfig) -> bool:
+    """The video and its ground truth exist and record this config and renderer."""
+    mp4, gt = out_dir / f"{video_id}.{cfg.container}", out_dir / f"{video_id}.gt"
+    return (mp4.is_file() and (gt / "rig.json").is_file() and config_from_rig(gt) == cfg
+            and load_rig(gt).get("renderer") == RENDERER_VERSION)
+
+
+def render_set(configs: dict[str, SynthConfig], captions: dict[str, str], out_dir: str | Path,
+               manifest: str | Path, jobs: int = 2, progress: bool = True,
+               rendered: dict[str, float] | None = None) -> list[Source]:
+    """Render each config not rendered yet and write the manifest of them all (paths relative to it).
+    ``rendered`` gets the seconds each render took (the cached ones are not in it)."""
     out_dir, manifest = Path(out_dir), Path(manifest)
     sources = []
-    for vid, cfg in SAMPLE.items():
-        mp4, gt = out_dir / f"{vid}.mp4", out_dir / f"{vid}.gt"
-        cached = (mp4.is_file() and (gt / "rig.json").is_file() and load_rig(gt)["config"] == dataclasses.asdict(cfg)
-                  and load_rig(gt).get("renderer") == RENDERER_VERSION)
-        if not cached:
+    for vid, cfg in configs.items():
+        if not is_rendered(out_dir, vid, cfg):
+            t0 = time.perf_counter()
             render_video(cfg, out_dir, vid, jobs=jobs, progress=progress)
-        rel = os.path.relpath(mp4.resolve(), manifest.resolve().parent)
-        sources.append(Source(video_id=vid, url=rel, title=f"Synthetic {cfg.preset} ({vid})", caption=CAPTIONS[vid],
+            if rendered is not None:
+                rendered[vid] = round(time.perf_counter() - t0, 2)
+        path = out_dir / f"{vid}.{cfg.container}"
+        rel = os.path.relpath(path.resolve(), manifest.resolve().parent)
+        sources.append(Source(video_id=vid, url=rel, title=f"Synthetic {cfg.preset} ({vid})", caption=captions[vid],
                               city="Synthville", license="CC-BY-4.0 (StereoUrban synthetic)",
                               baseline_m=cfg.baseline_m))
     write_manifest(manifest, sources)
     return sources
+
+
+def build_sample(out_dir: str | Path, manifest: str | Path, jobs: int = 2, progress: bool = True) -> list[Source]:
+    return render_set(SAMPLE, CAPTIONS, out_dir, manifest, jobs, progress)

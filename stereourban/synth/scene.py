@@ -93,6 +93,8 @@ class Scene:
     pedestrians: list[Pedestrian]
     zones: list[GroundZone]
     side_y: float
+    road_half: float = ROAD_HALF  # kerb to centre of the main street (the renderer's markings)
+    side_road_half: float = SIDE_ROAD_HALF
     sun: np.ndarray = field(default_factory=lambda: _unit([0.45, -0.35, 0.82]))
 
     def boxes_at(self, t: float) -> list[Box]:
@@ -128,20 +130,22 @@ def _buildings_along(rng: np.random.Generator, axis: int, a0: float, a1: float, 
 
 
 def build_scene(seed: int, side_y: float, length: float, side_length: float, pedestrians: int,
-                walker_x: float) -> Scene:
+                walker_x: float, street_half: float = STREET_HALF) -> Scene:
     """Build the street. ``length``: main street extent north of y=0; ``side_length``: side street
-    extent east of the main street; ``walker_x``: the walker's line (pedestrians keep clear)."""
+    extent east of the main street; ``walker_x``: the walker's line (pedestrians keep clear);
+    ``street_half``: facade to centre of the main street, whose road is half as wide."""
     rng = np.random.default_rng(seed)
+    road_half = street_half / 2
     y0, y1 = -40.0, length
-    sx1 = STREET_HALF + side_length
+    sx1 = street_half + side_length
     boxes: list[Box] = []
     # main street facades (west side continuous, east side with the side street gap)
-    boxes += _buildings_along(rng, 1, y0, y1, -STREET_HALF, -14.0)
-    boxes += _buildings_along(rng, 1, y0, side_y - SIDE_HALF, STREET_HALF, 14.0)
-    boxes += _buildings_along(rng, 1, side_y + SIDE_HALF, y1, STREET_HALF, 14.0)
+    boxes += _buildings_along(rng, 1, y0, y1, -street_half, -14.0)
+    boxes += _buildings_along(rng, 1, y0, side_y - SIDE_HALF, street_half, 14.0)
+    boxes += _buildings_along(rng, 1, side_y + SIDE_HALF, y1, street_half, 14.0)
     # side street facades (south and north), starting behind the corner blocks
-    boxes += _buildings_along(rng, 0, STREET_HALF + 14.0, sx1, side_y - SIDE_HALF, -14.0)
-    boxes += _buildings_along(rng, 0, STREET_HALF + 14.0, sx1, side_y + SIDE_HALF, 14.0)
+    boxes += _buildings_along(rng, 0, street_half + 14.0, sx1, side_y - SIDE_HALF, -14.0)
+    boxes += _buildings_along(rng, 0, street_half + 14.0, sx1, side_y + SIDE_HALF, 14.0)
     # closing buildings at the far ends
     boxes.append(Box(np.array([-40.0, y1, 0]), np.array([40.0, y1 + 15, 30]), "stone", "concrete", True, "poster_d", 3.0))
     boxes.append(Box(np.array([-40.0, y0 - 15, 0]), np.array([40.0, y0, 30]), "plaster", "concrete", True, "poster_a", 9.0))
@@ -159,28 +163,28 @@ def build_scene(seed: int, side_y: float, length: float, side_length: float, ped
 
     for y in np.arange(y0 + 6, y1 - 6, 11.0):
         if abs(y - side_y) > SIDE_HALF + 4:
-            boxes += car(-ROAD_HALF + 1.1, float(y + rng.uniform(-2, 2)), True)
+            boxes += car(-road_half + 1.1, float(y + rng.uniform(-2, 2)), True)
         if rng.random() < 0.6 and abs(y - side_y) > SIDE_HALF + 4:
-            boxes += car(ROAD_HALF - 1.1, float(y + rng.uniform(-2, 2)), True)
-    for x in np.arange(STREET_HALF + 8, sx1 - 6, 12.0):
+            boxes += car(road_half - 1.1, float(y + rng.uniform(-2, 2)), True)
+    for x in np.arange(street_half + 8, sx1 - 6, 12.0):
         boxes += car(float(x + rng.uniform(-2, 2)), side_y + SIDE_ROAD_HALF - 1.0, False)
 
     # street furniture on the sidewalks: poles, planters, bins
     for y in np.arange(y0 + 3, y1, 9.0):
-        for x in (-ROAD_HALF - 0.5, ROAD_HALF + 0.5):
+        for x in (-road_half - 0.5, road_half + 0.5):
             if abs(y - side_y) > SIDE_HALF + 1:
                 boxes.append(Box(np.array([x - 0.07, y - 0.07, 0]), np.array([x + 0.07, y + 0.07, 4.5]), "metal", "metal"))
         if rng.random() < 0.5:
-            x = -STREET_HALF + 0.9
+            x = -street_half + 0.9
             boxes.append(Box(np.array([x - 0.5, y + 2 - 0.5, 0]), np.array([x + 0.5, y + 2 + 0.5, 0.6]), "wood", "grass"))
-    for x in np.arange(STREET_HALF + 4, sx1, 10.0):
+    for x in np.arange(street_half + 4, sx1, 10.0):
         yy = side_y - SIDE_ROAD_HALF - 0.4
         boxes.append(Box(np.array([x - 0.07, yy - 0.07, 0]), np.array([x + 0.07, yy + 0.07, 4.5]), "metal", "metal"))
 
     # ground: sidewalks everywhere, asphalt roads, markings
     zones = [
         GroundZone((-200, -200), (400, 400), "paving"),
-        GroundZone((-ROAD_HALF, y0 - 20), (ROAD_HALF, y1 + 20), "asphalt"),
+        GroundZone((-road_half, y0 - 20), (road_half, y1 + 20), "asphalt"),
         GroundZone((0, side_y - SIDE_ROAD_HALF), (sx1 + 20, side_y + SIDE_ROAD_HALF), "asphalt"),
     ]
 
@@ -195,14 +199,14 @@ def build_scene(seed: int, side_y: float, length: float, side_length: float, ped
         elif r < 0.8:  # along the side street
             y = float(rng.choice([side_y - SIDE_HALF + 0.6, side_y + SIDE_HALF - 0.8, side_y + 1.0]))
             d = np.array([1.0 if rng.random() < 0.5 else -1.0, 0.0, 0])
-            start = np.array([STREET_HALF + 2 if d[0] > 0 else sx1 - 5, y, 0])
+            start = np.array([street_half + 2 if d[0] > 0 else sx1 - 5, y, 0])
             span = side_length - 8
         else:  # crossing the main street
             y = float(rng.uniform(y0 + 10, y1 - 10))
             d = np.array([1.0 if rng.random() < 0.5 else -1.0, 0.0, 0])
-            start = np.array([-STREET_HALF + 1.0 if d[0] > 0 else ROAD_HALF + 0.2, y, 0])
-            span = STREET_HALF + ROAD_HALF - 1.2
+            start = np.array([-street_half + 1.0 if d[0] > 0 else road_half + 0.2, y, 0])
+            span = street_half + road_half - 1.2
         peds.append(Pedestrian(start, d, float(rng.uniform(0.9, 1.6)), float(span), float(rng.uniform(1.55, 1.9)),
                                str(rng.choice(tx.CLOTHES)), str(rng.choice(tx.TROUSERS)),
                                float(rng.uniform(0, span))))
-    return Scene(boxes, peds, zones, side_y)
+    return Scene(boxes, peds, zones, side_y, road_half=road_half)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import multiprocessing as mp
 import sys
 from dataclasses import dataclass, field
@@ -33,9 +34,9 @@ from ..config import ConfigError, from_dict
 from ..geometry.camera import Equirect, Fisheye
 from ..geometry.poses import make_pose, rot_xyz_deg, write_tum
 from ..workspace import atomic_dir, atomic_write_json
-from .path import PathPlan, camera_poses, path_length_m
+from .path import PathPlan, centreline, camera_poses, path_length_m
 from .render import Renderer
-from .scene import Scene, build_scene
+from .scene import Box, Scene, build_scene
 
 LAYOUTS = ("sbs", "rl", "tb", "mono", "dup")
 PROJECTIONS = ("equirect", "fisheye")
@@ -73,6 +74,13 @@ class SynthConfig:
     codec: str = "h264"  # h264, hevc, av1, vp9
     pix_fmt: str = "yuv420p"  # or yuv420p10le
     bitrate_kbps: int = 0  # a target bitrate instead of crf (a streaming re-encode's), 0: crf
+    # the walk's layout (the training corpus varies these; the defaults are the sample's street)
+    street_half_m: float = 8.0  # facade to centre of the main street; its road is half as wide
+    turn_deg: float = 90.0  # walk / crowd: the turn into the side street, 0 = straight over its crossing
+    first_straight_m: float = 0.0  # walk / crowd: metres before the side street (0: 35 % of the walk, 4-12 m)
+    mirror: bool = False  # the world mirrored east-west: the side street on the left, a left turn
+    detours: list[list[float]] = field(default_factory=list)  # [metres along, offset m to the right]: an obstacle on the walker's line
+    pauses: list[list[float]] = field(default_factory=list)  # [start s, duration s]: the walker stops (a kerb, a light)
 
     def validate(self) -> None:
         if self.preset not in PRESETS:
@@ -95,6 +103,15 @@ class SynthConfig:
             raise ConfigError("fisheye eyes have no equi box: use meta mesh (a fisheye mesh) or none")
         if self.projection == "fisheye" and not 120 <= self.fov_deg <= 250:
             raise ConfigError(f"fov_deg {self.fov_deg} is outside 120-250 degrees")
+        if self.turn_deg not in (0.0, 90.0):
+            raise ConfigError(f"turn_deg {self.turn_deg}: the street has a side street at 90 degrees (90) or a crossing (0)")
+        if not 5.0 <= self.street_half_m <= 14.0:
+            raise ConfigError(f"street_half_m {self.street_half_m} is outside 5-14 m")
+        for key, pairs in (("detours", self.detours), ("pauses", self.pauses)):
+            if any(len(p) != 2 for p in pairs):
+                raise ConfigError(f"{key}: each entry is a pair of numbers")
+        if any(not 0.3 <= abs(off) <= 1.2 for _, off in self.detours):
+            raise ConfigError("detours: an offset of 0.3-1.2 m each (the walker stays on the sidewalk)")
 
     @property
     def n_frames(self) -> int:
@@ -117,15 +134,40 @@ def preset_defaults(preset: str) -> dict:
 
 def _plan(cfg: SynthConfig) -> tuple[PathPlan, float]:
     """Walker's plan and the y of the side street it turns into."""
-    start = (5.5, 2.0)
+    start = (cfg.street_half_m / 2 + 1.5, 2.0)  # 1.5 m from the kerb
+    extra = {"detours": tuple(map(tuple, cfg.detours)), "pauses": tuple(map(tuple, cfg.pauses))}
     if cfg.preset == "stand":
         return PathPlan(start, 0.0, 0.0, 1.0, standing=True), 20.0
     if cfg.preset == "straight":
-        return PathPlan(start, 1e6, 0.0, 1.0), 40.0
-    first = max(4.0, min(12.0, 0.35 * cfg.seconds * cfg.speed_mps))
+        return PathPlan(start, 1e6, 0.0, 1.0, **extra), 40.0
+    first = cfg.first_straight_m or max(4.0, min(12.0, 0.35 * cfg.seconds * cfg.speed_mps))
     radius = 3.0
     side_y = start[1] + first + radius + 3.0  # the turn ends on the side street's south sidewalk
-    return PathPlan(start, first, 90.0, radius), side_y
+    return PathPlan(start, first, cfg.turn_deg, radius, **extra), side_y
+
+
+def obstacles(plan: PathPlan) -> list[Box]:
+    """The obstacle of each detour: a planter box on the walker's line (the sidestep passes it)."""
+    out = []
+    for k, (sc, _) in enumerate(plan.detours):
+        x, y, psi = (float(a[0]) for a in centreline(plan, np.array([float(sc)])))
+        along_y = abs(math.cos(psi)) > 0.5
+        ha, hc = 0.8, 0.3  # half length along the walk, half width across
+        hx, hy = (hc, ha) if along_y else (ha, hc)
+        out.append(Box(np.array([x - hx, y - hy, 0.0]), np.array([x + hx, y + hy, 1.1]), "wood", "grass",
+                       offset=3.7 * k))
+    return out
+
+
+MIRROR = np.diag([-1.0, 1.0, 1.0, 1.0])  # x -> -x, on world and camera axes alike: S @ T @ S
+
+
+def render_poses(cfg: SynthConfig, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera poses in the scene as built. A mirrored walk is rendered in the unmirrored scene by
+    mirrored cameras and its images flipped left-right (a mirror image is the mirrored world's view)."""
+    if not cfg.mirror:
+        return left, right
+    return MIRROR @ left @ MIRROR, MIRROR @ right @ MIRROR
 
 
 def make_scene(cfg: SynthConfig) -> tuple[Scene, PathPlan]:
@@ -134,7 +176,8 @@ def make_scene(cfg: SynthConfig) -> tuple[Scene, PathPlan]:
     peds = cfg.pedestrians if cfg.pedestrians >= 0 else preset_defaults(cfg.preset)["pedestrians"]
     length = max(side_y + 45.0, plan.start[1] + travel + 45.0)
     scene = build_scene(cfg.seed, side_y, length, side_length=max(60.0, travel + 40.0), pedestrians=peds,
-                        walker_x=plan.start[0])
+                        walker_x=plan.start[0], street_half=cfg.street_half_m)
+    scene.boxes += obstacles(plan)
     return scene, plan
 
 
@@ -144,10 +187,13 @@ def rig_transform(cfg: SynthConfig) -> np.ndarray:
 
 
 def trajectory(cfg: SynthConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Timestamps (frame / fps), left and right eye camera-to-world poses."""
-    _, plan = make_scene(cfg)
+    """Timestamps (frame / fps), left and right eye camera-to-world poses (the ground truth; a
+    mirrored walk's in the mirrored world)."""
+    plan, _ = _plan(cfg)
     times = np.arange(cfg.n_frames) / cfg.fps
     left = camera_poses(plan, times, cfg.speed_mps, cfg.camera_height_m, cfg.seed)
+    if cfg.mirror:
+        left = MIRROR @ left @ MIRROR
     right = left @ rig_transform(cfg)
     return times, left, right
 
@@ -163,6 +209,7 @@ def _init_worker(cfg_dict: dict) -> None:
     cfg = from_dict(SynthConfig, cfg_dict, "synth")
     scene, _ = make_scene(cfg)
     times, left, right = trajectory(cfg)
+    left, right = render_poses(cfg, left, right)
     eye = eye_model(cfg)
     _W.update(cfg=cfg, renderer=Renderer(scene), times=times, left=left, right=right, eye=eye,
               inside=eye.inside() if isinstance(eye, Fisheye) else None)
@@ -186,6 +233,8 @@ def _render_frame(i: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | N
         if cfg.layout in ("mono", "dup") and k == 1:
             break
         rgb, rng_m = r.render(_W["eye"], pose, t)
+        if cfg.mirror:
+            rgb, rng_m = rgb[:, ::-1], rng_m[:, ::-1]
         if _W["inside"] is not None:  # a fisheye lens images a circle; the rest of the sensor is dark
             rgb[~_W["inside"]] = 0.0
             rng_m = np.where(_W["inside"], rng_m, np.inf)
