@@ -88,6 +88,7 @@ def corpus_shards(root: Path, videos: int = 8, seconds: float = 30.0, val: int =
 
     cc = CorpusConfig(videos=videos, val_videos=val, test_videos=test, seconds=seconds, fps=2.0, seed=seed)
     cam = Pinhole.from_hfov(W_IMG, H_IMG, 90.0)
+    ray_z = cam.rays()[..., 2]  # range along a ray -> depth along the optical axis
     rule, parts = ArrivalRule(), []
     for vid, (cfg, _) in corpus_configs(cc).items():
         times, left, _right = trajectory(cfg)
@@ -101,7 +102,7 @@ def corpus_shards(root: Path, videos: int = 8, seconds: float = 30.0, val: int =
             """(JPEG, depth PNG) of the image as the walk sees it, and the depth of the view as rendered."""
             if i not in frames:
                 rgb, rng_m = renderer.render(cam, scene_left[i], float(times[i]))
-                z = rng_m * cam.rays()[..., 2]  # range along the ray -> depth along the optical axis
+                z = rng_m * ray_z
                 shown, zs = (rgb[:, ::-1], z[:, ::-1]) if cfg.mirror else (rgb, z)
                 img = cv2.cvtColor(np.clip(shown * 255, 0, 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
                 small = cv2.resize(np.where(np.isfinite(zs), zs, 0).astype(np.float32), (40, 30),
