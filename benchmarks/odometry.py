@@ -15,6 +15,17 @@ from pathlib import Path
 import numpy as np
 
 
+def accuracy_of(times, poses_wc, gt_tum: Path) -> dict:
+    """evo's figures (``evaluate_tum``) of a trajectory held in memory."""
+    from stereourban.geometry.poses import write_tum
+    from stereourban.odometry.evaluate import evaluate_tum
+
+    with tempfile.TemporaryDirectory() as d:
+        est = Path(d) / "est.tum"
+        write_tum(est, np.asarray(times), poses_wc)
+        return evaluate_tum(est, gt_tum)
+
+
 def bench_clip(clip_dir: Path, gt_tum: Path, colmap: bool = True) -> list[dict]:
     from stereourban.clips import RectifiedClip
     from stereourban.stages.odometry import OdometryConfig
@@ -39,10 +50,7 @@ def bench_clip(clip_dir: Path, gt_tum: Path, colmap: bool = True) -> list[dict]:
                 break
             ts.append(t)
         wall = time.perf_counter() - t0
-        with tempfile.TemporaryDirectory() as d:
-            est = Path(d) / "est.tum"
-            write_tum(est, np.array(ts), vo.poses_wc())
-            acc = evaluate_tum(est, gt_tum)
+        acc = accuracy_of(ts, vo.poses_wc(), gt_tum)
         out.append({"clip": clip_dir.name, "bundle_adjustment": ba, "frames": len(ts),
                     "vo_fps": round(len(ts) / wall, 1), "with_decode_fps": round(len(ts) / (wall + decode), 1),
                     "ate_pct_of_length": round(acc["ate_se3_pct_of_length"], 3), "ate_m": round(acc["ate_se3_rmse_m"], 4),

@@ -31,6 +31,9 @@ alternatives and the decode floor in the same run, as JSON (benchmarks/report.js
   local executor and on a local Ray (speed-ups).
 - synth: render time per stereo frame and a 10 s / 30 fps clip's wall time.
 - decode/probe: the sample's decode rate and probe's cost relative to it.
+- nuisances: the VO's ATE, scale error and speed on three walks rendered clean and with a
+  rolling shutter, motion blur, exposure / white-balance steps, a streaming re-encode and all
+  of them, the rolling-shutter model off and on (renders made once into data/bench/nuisance).
 """
 
 from __future__ import annotations
@@ -93,7 +96,8 @@ def bench_decode_and_probe(video: Path) -> dict:
             "probe_s": round(pr, 2), "probe_over_decode": round(pr / decode, 3)}
 
 
-SECTIONS = ("rectify", "real_sources", "odometry", "shards", "scale_out", "policy", "synth", "report", "training")
+SECTIONS = ("rectify", "real_sources", "odometry", "shards", "scale_out", "policy", "synth", "report", "training",
+            "nuisances")
 
 
 def main() -> None:
@@ -176,6 +180,10 @@ def main() -> None:
         from benchmarks import report as rpb
 
         report["report"] = rpb.bench()  # needs `make stages`
+    if want("nuisances"):  # issue 20: a real camera's rolling shutter, blur, exposure steps, re-encode
+        from benchmarks import nuisances as nb
+
+        report["nuisances"] = nb.bench()
     if want("training"):
         from benchmarks import training as tb
 
@@ -188,6 +196,11 @@ def main() -> None:
         print(line)
         lines.append(line)
 
+    if report.get("nuisances"):
+        from benchmarks.nuisances import lines as nuisance_lines
+
+        for line in nuisance_lines(report["nuisances"]):
+            say(line)
     tr = report.get("training") or {}
     if tr.get("corpus"):
         c = tr["corpus"]

@@ -404,8 +404,19 @@ def synth_cmd(out_dir: Path = typer.Argument(..., help="Folder for NAME.mp4 and 
               container: str = typer.Option("mp4", help="mp4, or webm (VP9/AV1 with Matroska StereoMode + Projection)"),
               codec: str = typer.Option("h264", help="h264, hevc, av1, vp9"),
               pix_fmt: str = typer.Option("yuv420p", "--pix-fmt", help="yuv420p or yuv420p10le"),
+              rolling_shutter_ms: float = typer.Option(0.0, "--rolling-shutter-ms",
+                                                       help="Sensor readout, ms: row v exposed at t + (v/H - 1/2) R"),
+              exposure_ms: float = typer.Option(0.0, "--exposure-ms", help="Exposure, ms: motion blur from "
+                                                "sub-frame renders"),
+              exposure_steps: int = typer.Option(0, "--exposure-steps", help="Auto-exposure gain steps over the walk"),
+              white_balance_steps: int = typer.Option(0, "--white-balance-steps", help="White-balance steps"),
+              eye_colour: str = typer.Option("1,1,1", "--eye-colour", help="The right eye's fixed R,G,B gain"),
+              stream_mbps: float = typer.Option(0.0, "--stream-mbps", help="Re-encode as streamed: Mb/s at "
+                                                "3840x2160 30 fps, scaled to this size (YouTube 4K: 12-20)"),
+              stream_codec: str = typer.Option("vp9", "--stream-codec", help="vp9 or av1"),
               jobs: int = typer.Option(2, "--jobs", "-j"), quiet: bool = QuietOpt) -> None:
-    """Render a synthetic VR180 walking video with exact ground truth."""
+    """Render a synthetic VR180 walking video with exact ground truth (and, on request, a real
+    camera's nuisances: rolling shutter, blur, exposure and colour steps, a streaming re-encode)."""
     from .synth.video import SynthConfig, render_video
 
     w, h = _eye_size(eye_size)
@@ -413,9 +424,16 @@ def synth_cmd(out_dir: Path = typer.Argument(..., help="Folder for NAME.mp4 and 
         mis = [float(v) for v in misalignment.split(",")]
     except ValueError:
         _fail(f"--misalignment must be three comma-separated degrees, got {misalignment!r}")
+    try:
+        colour = [float(v) for v in eye_colour.split(",")]
+    except ValueError:
+        _fail(f"--eye-colour must be three comma-separated gains, got {eye_colour!r}")
     cfg = SynthConfig(preset=preset, seconds=seconds, fps=fps, eye_width=w, eye_height=h, seed=seed, layout=layout,
                       baseline_m=baseline, misalignment_deg=mis, pedestrians=pedestrians, projection=projection,
-                      fov_deg=fov, meta=meta, container=container, codec=codec, pix_fmt=pix_fmt)
+                      fov_deg=fov, meta=meta, container=container, codec=codec, pix_fmt=pix_fmt,
+                      rolling_shutter_ms=rolling_shutter_ms, exposure_ms=exposure_ms, exposure_steps=exposure_steps,
+                      white_balance_steps=white_balance_steps, eye_colour=colour, stream_mbps_4k=stream_mbps,
+                      stream_codec=stream_codec)
     try:
         cfg.validate()
     except ConfigError as e:

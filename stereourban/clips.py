@@ -13,7 +13,9 @@
   (= frame_index / source fps: the source clock), one entry per frame of the video.
 - ``calib.json``: intrinsics ``K`` (fx, fy, cx, cy; OpenCV pixel centres), size, ``baseline_m``,
   the right lens's estimated rotation (``misalignment``), the residual vertical disparity,
-  the source layout and field of view, the clip's span on the source clock.
+  the source layout and field of view, the clip's span on the source clock, and ``row_time``:
+  a grid (every 16 px of the left view) of where in the sensor's readout each pixel was seen,
+  -0.5 (the eye's first row) to 0.5 (its last), for the VO's rolling-shutter model.
 """
 
 from __future__ import annotations

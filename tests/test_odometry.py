@@ -210,3 +210,165 @@ def test_the_colmap_method_can_be_asked_for_and_a_bad_one_is_refused(tmp_path):
     cfg.odometry.method = "orb-slam"
     with pytest.raises(ConfigError, match="orb-slam"):
         odometry.STAGE.check(cfg)
+
+
+def _rolling_views(rng, readout_s=0.03, twist=(0.0, 0.6, 0.05, 0.2, -0.05, 1.3)):
+    """Points seen by a rolling-shutter pinhole: each at the time of the row it lands on
+    (fixed-point iteration), through the camera's first-order motion (rad/s, m/s)."""
+    from stereourban.odometry.ba import motion_at
+
+    K = np.array([[320, 0, 319.5], [0, 320, 239.5], [0, 0, 1.0]])
+    X = np.c_[rng.uniform(-4, 4, 400), rng.uniform(-2, 1.5, 400), rng.uniform(2, 12, 400)]
+    row_time = lambda uv: (uv[:, 1] + 0.5) / 480 - 0.5
+    tw = np.asarray(twist, float)
+
+    def observe(T, shift=0.0):
+        uv = np.zeros((len(X), 2)) + [319.5, 239.5]
+        for _ in range(6):
+            Rd, td = motion_at(tw, readout_s * row_time(uv))
+            Xc = (Rd @ (X @ T[:3, :3].T + T[:3, 3])[:, :, None])[:, :, 0] + td
+            Xc[:, 0] -= shift
+            uv = Xc[:, :2] / Xc[:, 2:] * 320 + [319.5, 239.5]
+        return uv
+
+    return K, X, tw, row_time, observe
+
+
+def test_rolling_shutter_pose_and_adjustment_recover_the_middle_rows_pose():
+    """Matches observed at their rows' times: the global-shutter fit is off by centimetres and
+    tenths of a degree at a turn's 35 deg/s; the first-order model recovers the middle row's pose."""
+    from scipy.spatial.transform import Rotation
+
+    from stereourban.odometry.ba import bundle_adjust, motion_at, refine_pose
+
+    rng = np.random.default_rng(1)
+    K, X, tw, row_time, observe = _rolling_views(rng)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = Rotation.from_rotvec([0.01, 0.2, 0.0]).as_matrix(), [0.1, 0.0, -0.5]
+    uv = observe(T) + rng.normal(0, 0.2, (len(X), 2))
+    start = T.copy()
+    start[:3, 3] += [0.02, -0.01, 0.03]
+    gs, _ = refine_pose(K, start, X, uv)
+    rs, err = refine_pose(K, start, X, uv, motion_at(tw, 0.03 * row_time(uv)))
+    off = lambda A: (np.linalg.norm(A[:3, 3] - T[:3, 3]), np.degrees(Rotation.from_matrix(A[:3, :3] @ T[:3, :3].T).magnitude()))
+    assert off(gs)[0] > 0.005 and off(gs)[1] > 0.1
+    assert off(rs)[0] < 0.003 and off(rs)[1] < 0.02 and np.median(err) < 0.3
+
+    # the windowed adjustment: 4 frames a tenth of a second apart, stereo observations on the same rows
+    F, B = 4, 0.063
+    poses = np.tile(np.eye(4), (F, 1, 1))
+    for i in range(F):
+        poses[i, :3, :3] = Rotation.from_rotvec(tw[:3] * 0.1 * i).as_matrix()
+        poses[i, :3, 3] = tw[3:] * 0.1 * i * -1
+    of, op = np.repeat(np.arange(F), len(X)), np.tile(np.arange(len(X)), F)
+    ul = np.concatenate([observe(P) for P in poses]) + rng.normal(0, 0.2, (F * len(X), 2))
+    ur = np.concatenate([observe(P, B) for P in poses]) + rng.normal(0, 0.2, (F * len(X), 2))
+    ur[:, 1] = ul[:, 1]  # both eyes read a row at the same time
+    start = poses.copy()
+    for i in range(1, F):
+        start[i, :3, 3] += rng.normal(0, 0.02, 3)
+    centres = lambda A: -np.einsum("fji,fj->fi", A[:, :3, :3], A[:, :3, 3])
+    has = np.ones(F * len(X), bool)
+    rs_ba, _, _ = bundle_adjust(K, B, start, X * 1.02, of, op, ul, ur, has, rounds=3,
+                                motion=motion_at(np.tile(tw, (len(of), 1)), 0.03 * row_time(ul)))
+    assert np.abs(centres(rs_ba) - centres(poses)).max() < 0.004
+
+
+def _rolling_pinhole_walk(readout_s: float, seconds: float = 6.0, size=(400, 300), f: float = 320.0):
+    """A turning walk seen by a rolling-shutter stereo pinhole rig (rows read together in both
+    eyes), rendered directly at 10 Hz: frames [(t, left, right)], K, the middle rows' poses."""
+    from stereourban.geometry.camera import Pinhole
+    from stereourban.geometry.poses import make_pose
+    from stereourban.synth.render import Renderer
+    from stereourban.synth.video import SynthConfig, fine_poses, make_scene
+
+    cfg = SynthConfig(seconds=seconds, fps=30.0, seed=21, first_straight_m=3.0, pedestrians=0)
+    scene, _ = make_scene(cfg)
+    ft, left = fine_poses(cfg)
+    right = left @ make_pose(np.eye(3), np.array([cfg.baseline_m, 0.0, 0.0]))
+    step = ft[1] - ft[0]
+    at = lambda P: (lambda t: P[int(round((t - ft[0]) / step))])
+    cam = Pinhole(size[0], size[1], f, f, (size[0] - 1) / 2, (size[1] - 1) / 2)
+    r = Renderer(scene)
+    times = np.arange(0, cfg.n_frames, 3) / cfg.fps
+    frames = []
+    for t in times:
+        views = [r.render_rolling(cam, at(P), t, readout_s)[0] for P in (left, right)]
+        frames.append((t, *[np.clip(v.mean(-1) * 255, 0, 255).astype(np.uint8) for v in views]))
+    return frames, cam.K, times, left[np.round((times - ft[0]) / step).astype(int)]
+
+
+@pytest.fixture(scope="module")
+def rolling_walk():
+    return _rolling_pinhole_walk(0.03)
+
+
+def _vo_accuracy(frames, K, times, gt, tmp_path, ms: float, name: str) -> tuple[dict, list]:
+    from stereourban.geometry.poses import write_tum
+    from stereourban.odometry.stereo_vo import StereoVO, VOSettings
+
+    vo = StereoVO(K, 0.063, VOSettings(rolling_shutter_ms=ms), row_time=lambda uv: (uv[:, 1] + 0.5) / 300 - 0.5)
+    results = [vo.process(left, right, t) for t, left, right in frames]
+    tracked = [t for (t, _, _), r in zip(frames, results) if r.ok]
+    write_tum(tmp_path / "gt.tum", times, gt)
+    write_tum(tmp_path / f"{name}.tum", np.array(tracked), vo.poses_wc())
+    return evaluate_tum(tmp_path / f"{name}.tum", tmp_path / "gt.tum"), results
+
+
+def test_rolling_shutter_model_holds_the_labels_on_a_turning_walk_and_finds_the_readout(rolling_walk, tmp_path):
+    """A 30 ms readout on a turning walk: the VO with the model (rolling_shutter_ms = 30) tracks
+    closer to the ground truth than without it, and the readout estimated from the frames is 30 ms
+    give or take 7."""
+    from stereourban.odometry.stereo_vo import VOSettings, estimate_readout
+
+    frames, K, times, gt = rolling_walk
+    acc = {}
+    for ms in (0.0, 30.0):
+        acc[ms], results = _vo_accuracy(frames, K, times, gt, tmp_path, ms, f"rs{ms}")
+        assert all(r.ok for r in results)
+    # measured: 0.38 % / 1.05 % without the model, 0.15 % / 0.19 % with it
+    assert acc[30.0]["ate_se3_pct_of_length"] < 0.6 * acc[0.0]["ate_se3_pct_of_length"]
+    assert acc[30.0]["scale_error_pct"] < 0.5 < acc[0.0]["scale_error_pct"]
+    est = estimate_readout(frames[:40], K, 0.063, VOSettings(), lambda uv: (uv[:, 1] + 0.5) / 300 - 0.5)
+    assert est["rolling_shutter_ms"] == pytest.approx(30.0, abs=7.0)  # measured 26.8
+    assert est["gain_over_global_shutter_pct"] > 10
+    assert est["reproj_px_by_candidate_ms"]["30"] < est["reproj_px_by_candidate_ms"]["0"]
+
+
+def test_exposure_steps_are_tracked_through_and_a_blurred_frame_is_skipped_with_the_reason(rolling_walk, tmp_path):
+    """Auto exposure stepping by 25 % (and back) does not break tracking or the labels; a frame
+    blurred past tracking is skipped (its reason reported), and the segment goes on."""
+    import cv2
+
+    frames, K, times, gt = rolling_walk
+    gain = np.where((times > 2.0) & (times < 5.0), 1.25, 1.0) * np.where(times > 6.0, 0.8, 1.0)
+    stepped = [(t, np.clip(l * g, 0, 255).astype(np.uint8), np.clip(r * g * 0.97, 0, 255).astype(np.uint8))
+               for (t, l, r), g in zip(frames, gain)]
+    k = 30
+    stepped[k] = (stepped[k][0], cv2.GaussianBlur(stepped[k][1], (0, 0), 4.0), stepped[k][2])
+    acc, results = _vo_accuracy(stepped, K, times, gt, tmp_path, 30.0, "stepped")
+    assert results[k].skipped and results[k].reason.startswith("blurred: sharpness")
+    assert all(r.ok for i, r in enumerate(results) if i != k), [(i, r.reason) for i, r in enumerate(results) if not r.ok]
+    assert acc["ate_se3_pct_of_length"] < 0.3 and acc["scale_error_pct"] < 0.5
+
+
+def test_the_stage_estimates_a_global_shutter_as_none_and_reports_it(walk, tmp_path):
+    """``estimate_rolling_shutter`` on a global-shutter clip: the readout found is near 0, the ledger
+    says so, and the clip's row-time grid runs from the eye's top rows (-) to its bottom (+)."""
+    import json
+
+    mp4, ctx, _ = walk
+    shutil.copytree(ctx.workspace.root, tmp_path / "ws")
+    ws = Workspace(tmp_path / "ws")
+    grid = json.loads((ws.clip_dir("walk-c000") / "calib.json").read_text())["row_time"]
+    values = np.array(grid["values"])
+    assert values[0].max() < -0.15 and values[-1].min() > 0.15 and abs(values[len(values) // 2]).max() < 0.05
+    cfg = ctx.config
+    cfg.odometry.estimate_rolling_shutter, cfg.odometry.estimate_frames = True, 40
+    led = pipeline(StageContext(ws, cfg, force=True), [Source("walk", str(mp4))], stages=(odometry.STAGE,))
+    figs = led["walk-c000"].figures
+    assert led["walk-c000"].status == "done"
+    assert figs["rolling_shutter"]["rolling_shutter_ms"] == 0.0 and figs["rolling_shutter"]["frames"] == 40
+    assert figs["rolling_shutter"]["evidence"].startswith("none")
+    assert figs["rolling_shutter_ms"] == figs["rolling_shutter"]["rolling_shutter_ms"]
+    assert set(figs["rolling_shutter"]["reproj_px_by_candidate_ms"]) == {"0", "10", "20", "30", "40", "50"}

@@ -233,3 +233,77 @@ def test_corpus_layouts_mirror_detour_and_pause_do_what_they_say():
     kinds = [(c.turn_deg, c.mirror, bool(c.detours), bool(c.pauses), c.preset) for c, _ in corpus_configs(cc).values()]
     assert {k[0] for k in kinds} == {0.0, 90.0} and {k[1] for k in kinds} == {False, True}
     assert any(k[2] for k in kinds) and any(k[3] for k in kinds) and {k[4] for k in kinds} == {"walk", "crowd"}
+
+
+def test_rolling_shutter_renders_each_row_from_its_own_time():
+    """Row v of a rolling-shutter image is exactly the global-shutter image taken at that row's
+    time, t + ((v + 1/2) / H - 1/2) R: per-row rays, not a warp of one frame."""
+    from stereourban.synth.video import fine_poses
+
+    cfg = SynthConfig(preset="crowd", seconds=2.0, eye_width=96, eye_height=96, seed=3)
+    scene, _ = make_scene(cfg)
+    ft, fl = fine_poses(cfg)
+    step = ft[1] - ft[0]
+    pose_at = lambda t: fl[int(round((t - ft[0]) / step))]
+    eye, r = Equirect(96, 96, 180.0, 180.0), Renderer(scene)
+    t, R = 1.0, 0.03
+    rs_rgb, rs_range = r.render_rolling(eye, pose_at, t, R)
+    _, still = r.render(eye, pose_at(t), t)
+    moved = 0
+    for v in (3, 30, 48, 70, 93):
+        tv = t + ((v + 0.5) / 96 - 0.5) * R
+        _, at_tv = r.render(eye, pose_at(tv), tv)
+        fin = np.isfinite(at_tv[v]) & np.isfinite(rs_range[v])
+        static = fin & np.isfinite(still[v])
+        static[static] = np.abs(at_tv[v][static] - still[v][static]) < 0.5  # pedestrians move linearly over the readout
+        assert np.allclose(rs_range[v][static], at_tv[v][static], atol=2e-3)
+        moved += int(np.sum(np.abs(still[v][fin] - at_tv[v][fin]) > 1e-3))
+    assert moved > 20  # and the rows differ from the middle row's frame: the camera moved
+
+
+def test_camera_nuisances_are_rendered_and_recorded(render):
+    """Blur softens, auto exposure steps the brightness by the recorded gains, the right eye has
+    its recorded colour, and the streamed copy is VP9 at the scaled bitrate with its metadata."""
+    _, clean = decode_all(render("nuis-clean", fps=30.0, seconds=0.5, eye_width=128, eye_height=128))
+    # a long exposure of a fast turn, so that the blur spans pixels at this size
+    _, blur = decode_all(render("nuis-blur", preset="stand", seconds=0.5, eye_width=128, eye_height=128,
+                                exposure_ms=90.0, exposure_samples=5, noise_sigma=0.0))
+    _, sharp = decode_all(render("nuis-sharp", preset="stand", seconds=0.5, eye_width=128, eye_height=128, noise_sigma=0.0))
+    lap = lambda f: float(cv2.Laplacian(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY), cv2.CV_32F).var())
+    assert np.mean([lap(b) for b in blur]) < 0.9 * np.mean([lap(s) for s in sharp])
+    mp4 = render("nuis-exp", fps=30.0, seconds=2.0, eye_width=64, eye_height=64, exposure_steps=3,
+                 eye_colour=[1.1, 1.0, 0.9])
+    gt = mp4.with_suffix(".gt")
+    gains = np.loadtxt(gt / "exposure.csv", delimiter=",", skiprows=1)
+    assert gains.shape == (60, 4) and gains[:, 1].max() / gains[:, 1].min() > 1.09
+    _, frames = decode_all(mp4)
+    lum = np.array([f[:, :64].astype(float).mean() for f in frames])
+    k = np.argmax(np.abs(np.log(gains[:, 1])))
+    assert lum[k] / lum[0] == pytest.approx(gains[k, 1] / gains[0, 1], rel=0.06)
+    rgb_l, rgb_r = frames[0][:, :64].reshape(-1, 3).mean(0), frames[0][:, 64:].reshape(-1, 3).mean(0)
+    assert rgb_r[0] / rgb_l[0] > rgb_r[2] / rgb_l[2] * 1.12  # the right eye: redder, less blue
+    # and the probe's content check still takes the halves for two views of one scene
+    from stereourban.video.content import stereo_evidence
+
+    assert np.median([stereo_evidence(f[:, :64], f[:, 64:])["hist_corr"] for f in frames[::10]]) > 0.6  # refused below 0.5
+    rig = json.loads((gt / "rig.json").read_text())
+    assert rig["nuisances"]["exposure_steps"] == 3 and rig["nuisances"]["right_eye_gain_rgb"][0] == pytest.approx(1.1385)
+    streamed = render("nuis-stream", fps=30.0, seconds=0.5, eye_width=128, eye_height=128, stream_mbps_4k=12.0)
+    with av.open(str(streamed)) as c:
+        assert c.streams.video[0].codec_context.name == "vp9"
+    info = spherical.read(streamed)
+    assert info.stereo == "sbs", info
+    assert info.projection == "equirect"
+    rig = json.loads((streamed.with_suffix(".gt") / "rig.json").read_text())
+    assert rig["nuisances"]["stream"]["kbps"] == round(12000 * 256 * 128 * 30 / (3840 * 2160 * 30))
+    assert not (streamed.with_suffix(".gt") / "master.mp4").exists()
+    assert len(clean) == len(decode_all(streamed)[1]) == 15
+
+
+def test_nuisance_settings_are_checked():
+    from stereourban.config import ConfigError
+
+    for bad in (dict(rolling_shutter_ms=40.0), dict(exposure_ms=-1.0), dict(stream_codec="h264"),
+                dict(eye_colour=[1.0, 1.0])):
+        with pytest.raises(ConfigError):
+            small(fps=30.0, **bad).validate()

@@ -38,10 +38,14 @@ class _Problem:
     ``sum_by_*``: 0/1 sparse matrices that add per-observation blocks up per frame, per point
     and per (point, frame) pair (one sparse product each, instead of dozens of bincounts)."""
 
-    def __init__(self, K, baseline, obs_frame, obs_point, uv_left, uv_right, has_right, F=0, P=0, Pm=0):
+    def __init__(self, K, baseline, obs_frame, obs_point, uv_left, uv_right, has_right, F=0, P=0, Pm=0, motion=None):
         from scipy.sparse import csr_matrix
 
         r = np.flatnonzero(has_right)
+        # a rolling shutter: each observation's camera moved by (Rd, td) since the frame's pose
+        # (first order in its row's time); a right observation shares its left one's row time
+        self.motion = None if motion is None else (np.concatenate([motion[0], motion[0][r]]),
+                                                   np.concatenate([motion[1], motion[1][r]]))
         self.n_left = len(obs_frame)
         self.f = np.concatenate([obs_frame, obs_frame[r]]).astype(int)
         self.p = np.concatenate([obs_point, obs_point[r]]).astype(int)
@@ -66,6 +70,8 @@ class _Problem:
         Rf = R[self.f]
         RX = (Rf @ X[self.p][:, :, None])[:, :, 0]
         Xc = RX + t[self.f]
+        if self.motion is not None:
+            Xc = (self.motion[0] @ Xc[:, :, None])[:, :, 0] + self.motion[1]
         Xc[:, 0] -= self.shift
         return Rf, RX, Xc
 
@@ -83,6 +89,8 @@ class _Problem:
         Jproj = np.zeros((len(z), 2, 3))
         Jproj[:, 0, 0], Jproj[:, 0, 2] = self.fx / z, -self.fx * Xc[:, 0] / z**2
         Jproj[:, 1, 1], Jproj[:, 1, 2] = self.fy / z, -self.fy * Xc[:, 1] / z**2
+        if self.motion is not None:
+            Jproj = Jproj @ self.motion[0]
         Jc = np.concatenate([-Jproj @ _skew(RX), Jproj], axis=2)  # d exp(dtheta) R X / d dtheta = -[R X]x
         Jp = Jproj @ Rf
         return res, Jc, Jp
@@ -149,24 +157,62 @@ def _apply(R, t, X, dc, dp):
     return R2, t + dc[:, 3:], X + dp
 
 
+def motion_at(twist: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A rolling shutter's first-order camera motion: for twists (n, 6) = (angular, linear velocity
+    in the camera frame, per second) and row times ``tau`` (n,) seconds from the frame's pose,
+    (Rd (n, 3, 3), td (n, 3)) with X_cam(tau) = Rd @ X_cam + td."""
+    tw = np.broadcast_to(np.asarray(twist, float), (len(tau), 6))
+    tau = np.asarray(tau, float)[:, None]
+    return Rotation.from_rotvec(tw[:, :3] * tau).as_matrix(), tw[:, 3:] * tau
+
+
+def refine_pose(K: np.ndarray, T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, motion=None,
+                iterations: int = 6, huber_px: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton on one world-to-camera pose from 2-D/3-D matches, each seen through its row's
+    ``motion`` (``motion_at``): the rolling-shutter form of OpenCV's solvePnPRefineLM. Returns the
+    pose and the final reprojection errors (px)."""
+    n = len(X)
+    prob = _Problem(K, 0.0, np.zeros(n, int), np.arange(n), uv, uv, np.zeros(n, bool), motion=motion)
+    R, t, Xa = T_cw[None, :3, :3].copy(), T_cw[None, :3, 3].copy(), np.asarray(X, float)
+    err = np.linalg.norm(prob.residuals(R, t, Xa), axis=1)
+    for _ in range(iterations):
+        res, Jc, _ = prob.linearise(R, t, Xa)
+        w = _huber(np.linalg.norm(res, axis=1), huber_px)
+        J = Jc.reshape(-1, 6) * np.repeat(w, 2)[:, None]
+        H = J.T @ Jc.reshape(-1, 6) + 1e-9 * np.eye(6)
+        d = np.linalg.solve(H, -(J.T @ res.ravel()))
+        R2 = Rotation.from_rotvec(d[:3]).as_matrix() @ R[0]
+        t2 = t[0] + d[3:]
+        err2 = np.linalg.norm(prob.residuals(R2[None], t2[None], Xa), axis=1)
+        if _robust_cost(err2, np.ones(n), huber_px) >= _robust_cost(err, np.ones(n), huber_px):
+            break
+        R, t, err = R2[None], t2[None], err2
+        if np.abs(d).max() < 1e-7:
+            break
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = R[0], t[0]
+    return out, err
+
+
 def bundle_adjust(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points: np.ndarray,
                   obs_frame: np.ndarray, obs_point: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray,
                   has_right: np.ndarray, reject_px: float = 3.0, rounds: int = 2, iterations: int = 4,
-                  huber_px: float = 1.0, tol: float = 1e-4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  huber_px: float = 1.0, tol: float = 1e-4, motion=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Adjust (F, 4, 4) world-to-camera poses (the first fixed) and (P, 3) points.
 
-    Observations: frame index, point index, left pixel, right pixel (valid where has_right).
-    A point needs two observations (two keyframes, or one stereo pair) to take part; the others
-    are returned as they came. Returns the poses, the points and each observation's final
-    left reprojection error (px).
+    Observations: frame index, point index, left pixel, right pixel (valid where has_right);
+    ``motion``: each observation's rolling-shutter motion (``motion_at``), or None (a global
+    shutter). A point needs two observations (two keyframes, or one stereo pair) to take part;
+    the others are returned as they came. Returns the poses, the points and each observation's
+    final left reprojection error (px).
     """
     with _BLAS.limit(limits=1, user_api="blas"):
         return _bundle_adjust(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left, uv_right, has_right,
-                              reject_px, rounds, iterations, huber_px, tol)
+                              reject_px, rounds, iterations, huber_px, tol, motion)
 
 
 def _bundle_adjust(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left, uv_right, has_right,
-                   reject_px, rounds, iterations, huber_px, tol):
+                   reject_px, rounds, iterations, huber_px, tol, motion=None):
     F = len(poses_cw)
     X_all = np.asarray(points, float).copy()
     # only points with two observations take part (two keyframes, or one stereo pair),
@@ -181,7 +227,7 @@ def _bundle_adjust(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left,
     take = new_id[obs_point] >= 0
     P = len(used)
     prob = _Problem(K, baseline, obs_frame[take], new_id[obs_point[take]], uv_left[take], uv_right[take],
-                    has_right[take], F, P, Pm)
+                    has_right[take], F, P, Pm, None if motion is None else (motion[0][take], motion[1][take]))
     R, t, X = poses_cw[:, :3, :3].copy(), poses_cw[:, :3, 3].copy(), X_all[used]
     active = np.ones(len(prob.f), bool)
     for _ in range(rounds):
@@ -211,6 +257,7 @@ def _bundle_adjust(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left,
     out = np.tile(np.eye(4), (F, 1, 1))
     out[:, :3, :3], out[:, :3, 3] = R, t
     X_all[used] = X
-    everything = _Problem(K, baseline, obs_frame, obs_point, uv_left, uv_right, np.zeros(len(obs_frame), bool))
+    everything = _Problem(K, baseline, obs_frame, obs_point, uv_left, uv_right, np.zeros(len(obs_frame), bool),
+                          motion=motion)
     left_err = np.linalg.norm(everything.residuals(R, t, X_all), axis=1)
     return out, X_all, left_err

@@ -22,7 +22,7 @@ import numpy as np
 from ..config import setting
 from ..geometry.poses import invert_pose as _inv
 from ..video.image import match_brightness, track_lk as _lk
-from .ba import bundle_adjust
+from .ba import bundle_adjust, motion_at, refine_pose
 
 
 
@@ -42,12 +42,19 @@ class VOSettings:
     keyframe_max_translation_m: float = setting(0.4, above=0)  # or when the camera moved this far
     bundle_adjustment: bool = True  # windowed stereo BA of the recent keyframes (odometry/ba.py)
     ba_window: int = setting(6, at_least=2)  # keyframes in the window (the oldest is held fixed)
+    # the sensor's readout (top row to bottom row), ms; 0 = a global shutter. Each feature is then
+    # seen at its row's time through the frame's motion (first order) in the pose and the BA
+    rolling_shutter_ms: float = setting(0.0, at_least=0, at_most=100)
+    # a left view whose sharpness (variance of the Laplacian) falls below this share of the recent
+    # frames' median is too blurred to track: skipped, with the reason in the quality CSV (0: never)
+    blur_reject_ratio: float = setting(0.35, at_least=0, at_most=0.95)
 
 
 @dataclass
 class FrameResult:
     ok: bool
     reason: str = ""
+    skipped: bool = False  # not tracked (too blurred), the segment goes on
     tracked: int = 0
     inliers: int = 0
     reproj_px: float = float("nan")
@@ -62,12 +69,66 @@ class _Keyframe:
     uv_l: np.ndarray
     uv_r: np.ndarray
     has_r: np.ndarray
+    twist: np.ndarray  # the camera's motion at the keyframe (rad/s, m/s, camera frame)
+    tau: np.ndarray  # each observation's row time, seconds from the frame's pose
+
+
+def equirect_row_time(K: np.ndarray):
+    """Readout fraction of each pixel of a pinhole view centred in a 180-degree equirect eye
+    (clips rectified before calib.json had its ``row_time`` grid): the source row is the latitude."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+
+    def frac(uv: np.ndarray) -> np.ndarray:
+        x, y = (uv[:, 0] - cx) / fx, (uv[:, 1] - cy) / fy
+        return np.arctan2(y, np.hypot(x, 1.0)) / np.pi
+
+    return frac
+
+
+def grid_row_time(grid: dict):
+    """Readout fraction at any pixel from calib.json's ``row_time`` grid (bilinear)."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    f = RegularGridInterpolator((np.asarray(grid["y"], float), np.asarray(grid["x"], float)),
+                                np.asarray(grid["values"], float), bounds_error=False, fill_value=None)
+    return lambda uv: f(np.asarray(uv, float)[:, ::-1]) if len(uv) else np.zeros(0)
+
+
+def _log_twist(D: np.ndarray, dt: float) -> np.ndarray:
+    """(angular, linear) velocity of a small camera motion D = T_cw(t + dt) @ T_wc(t)."""
+    from scipy.spatial.transform import Rotation
+
+    return np.concatenate([Rotation.from_matrix(D[:3, :3]).as_rotvec(), D[:3, 3]]) / dt
+
+
+def _exp_twist(twist: np.ndarray, dt: float) -> np.ndarray:
+    Rd, td = motion_at(twist[None], np.array([dt]))
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = Rd[0], td[0]
+    return out
+
+
+def sharpness(img: np.ndarray) -> float:
+    """Variance of the Laplacian over the image's variance, at half size: falls with motion blur,
+    not with an exposure or gain change."""
+    small = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    return float(cv2.Laplacian(small, cv2.CV_32F).var()) / max(float(small.var()), 1.0)
 
 
 class StereoVO:
-    def __init__(self, K: np.ndarray, baseline_m: float, settings: VOSettings | None = None):
+    def __init__(self, K: np.ndarray, baseline_m: float, settings: VOSettings | None = None, row_time=None,
+                 fps: float = 30.0):
+        """``row_time``: pixel (N, 2) -> readout fraction (``grid_row_time`` of the clip's calib),
+        default the equirect eye's; ``fps``: the frame rate for frames given without a time."""
         self.K, self.B = np.asarray(K, float), float(baseline_m)
         self.s = settings or VOSettings()
+        self.readout = self.s.rolling_shutter_ms / 1000.0
+        self.row_time = row_time or equirect_row_time(self.K)
+        self.fps = fps
+        self.twist = np.zeros(6)  # the camera's latest motion (frame-to-frame, per second)
+        self.history: list[tuple[float, np.ndarray]] = []  # (time, T_cw) of the last frames tracked
+        self.sharp: list[float] = []  # sharpness of recent tracked frames
+        self.skipped_run = 0  # frames skipped in a row as blurred
         self.points = np.zeros((0, 3))  # landmarks, world frame
         self.track_ids = np.zeros(0, int)
         self.track_uv = np.zeros((0, 2), np.float32)
@@ -75,7 +136,6 @@ class StereoVO:
         self.kf_of_frame: list[int] = []  # per frame: its reference keyframe's index
         self.rel: list[np.ndarray] = []  # per frame: T_cw(frame) relative to its keyframe's T_cw
         self.prev_left: np.ndarray | None = None
-        self.velocity = np.eye(4)  # last frame-to-frame motion (T_cw(k) @ T_wc(k-1))
         self.last_T_cw = np.eye(4)
 
     # ------------------------------------------------------------------ stereo features
@@ -89,9 +149,21 @@ class StereoVO:
         return uv_r, ok
 
     def _triangulate(self, uv: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
+        """Points in the frame's camera. Both eyes read a row at the same time, so a stereo pair
+        triangulates exactly in the camera of its row's time, at most a few centimetres from the
+        frame's (middle row's) camera; the bundle adjustment, which sees each observation at its
+        row's time, moves it from there. (Moving it back with the keyframe's motion at once, which
+        is then only the backward difference, measured worse on the benchmark's three walks:
+        worst scale error 0.61 % against 0.29 %.)"""
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
         z = fx * self.B / (uv[:, 0] - uv_r[:, 0])
         return np.stack([(uv[:, 0] - cx) * z / fx, (uv[:, 1] - cy) * z / fy, z], axis=1)
+
+    def _tau(self, uv: np.ndarray) -> np.ndarray:
+        """Row times (s from the frame's pose) of pixels."""
+        if self.readout <= 0 or len(uv) == 0:
+            return np.zeros(len(uv))
+        return self.readout * self.row_time(uv)
 
     def _detect(self, left: np.ndarray, existing: np.ndarray) -> np.ndarray:
         """New corners away from existing tracks, at most an even share per grid cell (one
@@ -139,8 +211,10 @@ class StereoVO:
             self.track_uv = np.vstack([self.track_uv, new_uv]).astype(np.float32)
             uv_r = np.vstack([uv_r, nr])
             ok_r = np.concatenate([ok_r, np.ones(len(ids), bool)])
-        self.keyframes.append(_Keyframe(frame, T_cw.copy(), self.track_ids.copy(), self.track_uv.astype(float).copy(),
-                                        np.where(ok_r[:, None], uv_r, 0.0), ok_r.copy()))
+        uv_l = self.track_uv.astype(float).copy()
+        self.keyframes.append(_Keyframe(frame, T_cw.copy(), self.track_ids.copy(), uv_l,
+                                        np.where(ok_r[:, None], uv_r, 0.0), ok_r.copy(), self.twist.copy(),
+                                        self._tau(uv_l)))
 
     def _bundle_adjust(self) -> None:
         kfs = self.keyframes[-self.s.ba_window:]
@@ -155,8 +229,12 @@ class StereoVO:
             ur.append(k.uv_r)
             hr.append(k.has_r)
         of, op = np.concatenate(of), np.concatenate(op)
+        motion = None
+        if self.readout > 0:
+            motion = motion_at(np.concatenate([np.broadcast_to(k.twist, (len(k.ids), 6)) for k in kfs]),
+                               np.concatenate([k.tau for k in kfs]))
         poses, X, err = bundle_adjust(self.K, self.B, np.stack([k.T_cw for k in kfs]), self.points[ids], of, op,
-                                      np.concatenate(ul), np.concatenate(ur), np.concatenate(hr))
+                                      np.concatenate(ul), np.concatenate(ur), np.concatenate(hr), motion=motion)
         for k, T in zip(kfs, poses):
             k.T_cw = T
         self.points[ids] = X
@@ -166,21 +244,66 @@ class StereoVO:
             self.track_ids, self.track_uv = self.track_ids[keep], self.track_uv[keep]
 
     # ------------------------------------------------------------------ per frame
-    def process(self, left: np.ndarray, right: np.ndarray) -> FrameResult:
+    def _blurred(self, left: np.ndarray) -> str:
+        """Why ``left`` is too blurred to track ("" if it is not), against the recent frames."""
+        if self.s.blur_reject_ratio <= 0:
+            return ""
+        sh = sharpness(left)
+        recent = self.sharp[-30:]
+        # a few frames in a row at most: after that the scene itself changed (a plain wall), not the blur
+        if len(recent) >= 5 and sh < self.s.blur_reject_ratio * float(np.median(recent)) and self.skipped_run < 2:
+            self.skipped_run += 1
+            return f"blurred: sharpness {sh:.3f}, {sh / float(np.median(recent)):.0%} of the recent frames' median"
+        self.skipped_run = 0
+        self.sharp.append(sh)
+        return ""
+
+    def _refine(self, T_cw: np.ndarray, obj: np.ndarray, img: np.ndarray, t: float) -> np.ndarray:
+        """The rolling-shutter pose: each match seen at its row's time through the frame's motion,
+        which is itself the backward difference to the last pose (twice: pose, then motion)."""
+        tau = self._tau(img)
+        for _ in range(2):
+            if self.history:
+                t_prev, T_prev = self.history[-1]
+                self.twist = _log_twist(T_cw @ _inv(T_prev), max(t - t_prev, 1e-6))
+            T_cw, _ = refine_pose(self.K, T_cw, obj, img, motion_at(self.twist, tau))
+        return T_cw
+
+    def _step_twist(self) -> None:
+        """Once a frame after a keyframe is tracked, the keyframe's motion becomes the central
+        difference of its neighbours' poses (the backward one lags by half a frame)."""
+        kf = self.keyframes[-1]
+        if self.readout <= 0 or len(self.history) < 3 or len(self.kf_of_frame) - 1 != kf.frame:
+            return
+        (t0, T0), _, (t2, T2) = self.history[-3:]
+        kf.twist = _log_twist(T2 @ _inv(T0), max(t2 - t0, 1e-6))
+
+    def process(self, left: np.ndarray, right: np.ndarray, t: float | None = None) -> FrameResult:
+        """Track one rectified pair (gray); ``t``: its time in seconds (default frame / fps)."""
         frame = len(self.kf_of_frame)
+        t = frame / self.fps if t is None else float(t)
         if frame == 0:
             self.prev_left = left
+            self.sharp.append(sharpness(left))
             self._add_keyframe(0, np.eye(4), left, right)
             if len(self.track_ids) < self.s.min_inliers:
                 return FrameResult(False, f"only {len(self.track_ids)} stereo features at the start")
             self.kf_of_frame.append(0)
             self.rel.append(np.eye(4))
+            self.history.append((t, np.eye(4)))
             return FrameResult(True, tracked=len(self.track_ids), inliers=len(self.track_ids), reproj_px=0.0, keyframe=True)
-        uv, ok = _lk(self.prev_left, left, self.track_uv)
+        why = self._blurred(left)
+        if why:
+            return FrameResult(False, why, skipped=True)
+        prev = self.prev_left
+        if abs(float(left.mean()) / max(float(prev.mean()), 1.0) - 1) > 0.02:  # an exposure step: LK wants constancy
+            prev = match_brightness(prev, left)
+        uv, ok = _lk(prev, left, self.track_uv)
         ids, uv = self.track_ids[ok], uv[ok]
         if len(ids) < self.s.min_inliers:
             return FrameResult(False, f"tracking lost: {len(ids)} features tracked", tracked=len(ids))
-        guess = self.velocity @ self.last_T_cw
+        t_prev = self.history[-1][0]
+        guess = _exp_twist(self.twist, t - t_prev) @ self.last_T_cw  # constant velocity
         rvec, _ = cv2.Rodrigues(guess[:3, :3])
         tvec = guess[:3, 3].reshape(3, 1).copy()
         obj, img = self.points[ids].astype(np.float64), uv.astype(np.float64)
@@ -192,13 +315,21 @@ class StereoVO:
             return FrameResult(False, f"pose lost: {n_in} PnP inliers of {len(ids)} tracks", tracked=len(ids), inliers=n_in)
         inl = inl.ravel()
         rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self.K, None, rvec, tvec)
-        proj, _ = cv2.projectPoints(obj[inl], rvec, tvec, self.K, None)
-        reproj = float(np.median(np.linalg.norm(proj.reshape(-1, 2) - img[inl], axis=1)))
         T_cw = np.eye(4)
         T_cw[:3, :3], _ = cv2.Rodrigues(rvec)
         T_cw[:3, 3] = tvec.ravel()
-        self.velocity = T_cw @ _inv(self.last_T_cw)
+        if self.readout > 0:
+            T_cw = self._refine(T_cw, obj[inl], img[inl], t)
+            Rd, td = motion_at(self.twist, self._tau(img[inl]))
+            Xc = (Rd @ (obj[inl] @ T_cw[:3, :3].T + T_cw[:3, 3])[:, :, None])[:, :, 0] + td
+            proj = Xc[:, :2] / Xc[:, 2:] * self.K[[0, 1], [0, 1]] + self.K[:2, 2]
+        else:
+            proj = cv2.projectPoints(obj[inl], cv2.Rodrigues(T_cw[:3, :3])[0], T_cw[:3, 3], self.K, None)[0].reshape(-1, 2)
+            self.twist = _log_twist(T_cw @ _inv(self.last_T_cw), max(t - t_prev, 1e-6))
+        reproj = float(np.median(np.linalg.norm(proj - img[inl], axis=1)))
         self.last_T_cw = T_cw
+        self.history = (self.history + [(t, T_cw)])[-3:]
+        self._step_twist()
         self.track_ids, self.track_uv = ids[inl], uv[inl].astype(np.float32)
         self.prev_left = left
         kf = self.keyframes[-1]
@@ -211,6 +342,7 @@ class StereoVO:
             if self.s.bundle_adjustment:
                 self._bundle_adjust()
                 self.last_T_cw = self.keyframes[-1].T_cw.copy()
+                self.history[-1] = (t, self.last_T_cw)
         self.kf_of_frame.append(len(self.keyframes) - 1)
         self.rel.append(T_cw @ _inv(self.keyframes[-1].T_cw) if not is_kf else np.eye(4))
         return FrameResult(True, tracked=len(ids), inliers=n_in, reproj_px=reproj, keyframe=is_kf)
@@ -221,3 +353,45 @@ class StereoVO:
         for k, rel in zip(self.kf_of_frame, self.rel):
             out.append(_inv(rel @ self.keyframes[k].T_cw))
         return np.array(out).reshape(-1, 4, 4)
+
+
+READOUT_CANDIDATES_MS = (0.0, 10.0, 20.0, 30.0, 40.0, 50.0)
+
+
+def estimate_readout(frames: list, K: np.ndarray, baseline_m: float, settings: VOSettings, row_time=None,
+                     candidates_ms: tuple[float, ...] = READOUT_CANDIDATES_MS, min_gain: float = 0.03) -> dict:
+    """The sensor's readout from the footage: ``frames`` [(t, left, right), ...] (a few seconds
+    with some turning) tracked once per candidate readout; the readout whose model leaves the
+    smallest mean PnP reprojection error wins, refined by a parabola through its neighbours. A
+    readout must beat the global shutter's error by ``min_gain`` (3 %) to count: a straight walk
+    barely shows a rolling shutter (it is the turning that skews rows), and noise alone moves the
+    curve by 1-2 %. (On our renders: 26.8 ms for a 30 ms readout on a turn, a 15 % gain; 0 for a
+    global shutter.) Returns the estimate (ms), the gain and each candidate's error (px)."""
+    from dataclasses import replace
+
+    errors = []
+    for ms in candidates_ms:
+        vo = StereoVO(K, baseline_m, replace(settings, rolling_shutter_ms=float(ms)), row_time=row_time)
+        e = []
+        for t, left, right in frames:
+            res = vo.process(left, right, t)
+            if res.ok and len(vo.kf_of_frame) > 1:
+                e.append(res.reproj_px)
+            elif not res.ok and not res.skipped:
+                break
+        errors.append(float(np.mean(e)) if len(e) >= 5 else float("inf"))
+    k = int(np.argmin(errors))
+    est = float(candidates_ms[k])
+    if 0 < k < len(errors) - 1 and np.isfinite(errors[k - 1]) and np.isfinite(errors[k + 1]):
+        a, b, c = errors[k - 1], errors[k], errors[k + 1]
+        curve = a - 2 * b + c
+        if curve > 0:
+            step = (candidates_ms[k + 1] - candidates_ms[k - 1]) / 2
+            est += step * 0.5 * (a - c) / curve
+    gain = 1 - errors[k] / errors[0] if candidates_ms[0] == 0 and np.isfinite(errors[0]) else float("nan")
+    evidence = not (gain < min_gain)  # nan (no global-shutter run to compare with): take the minimum
+    return {"rolling_shutter_ms": round(max(est, 0.0), 1) if evidence else 0.0, "frames": len(frames),
+            "gain_over_global_shutter_pct": round(100 * gain, 2),
+            "evidence": "the model's error falls with this readout" if evidence else
+            f"none: the best readout ({est:.0f} ms) lowers the error by {100 * gain:.1f} % only (< {100 * min_gain:g} %)",
+            "reproj_px_by_candidate_ms": {f"{m:g}": round(e, 4) for m, e in zip(candidates_ms, errors)}}

@@ -12,12 +12,18 @@ Outputs (contract): ``W/odometry/<clip_id>.tum`` when the clip was tracked throu
 segment, else ``<clip_id>.1.tum``, ``<clip_id>.2.tum``, ... each in its own world frame (its
 first left camera): camera-to-world, OpenCV axes, metres, source-clock timestamps. Beside
 them ``<clip_id>.quality.csv``: per frame the segment, tracked features, PnP inliers, inlier
-ratio, median reprojection error (px), keyframe flag, and why a segment ended.
+ratio, median reprojection error (px), keyframe flag, and why a segment ended or a frame was
+skipped (``blurred: ...``: too blurred to track; the segment goes on without its pose).
+
+A rolling shutter is modelled with ``odometry.rolling_shutter_ms`` (the readout; each feature
+seen at its row's time, the rows' times from calib.json's ``row_time`` grid), or estimated per
+clip with ``estimate_rolling_shutter`` (the ledger's ``rolling_shutter`` figure).
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import time
 from dataclasses import dataclass, field
@@ -30,7 +36,7 @@ from ..config import setting
 from ..filters.decision import FilterDecision
 from ..geometry.poses import write_tum
 from ..odometry.colmap_sfm import ColmapSettings
-from ..odometry.stereo_vo import StereoVO, VOSettings
+from ..odometry.stereo_vo import StereoVO, VOSettings, estimate_readout, grid_row_time
 from ..workspace import atomic_write_text
 from .base import Filtered, Outcome, Stage, StageContext, Task, show
 
@@ -49,7 +55,30 @@ class OdometryConfig(VOSettings):
     min_segment_s: float = setting(10.0, at_least=0)  # shorter tracked segments are dropped (the label horizon)
     black_max_mean: float = 8.0  # a left view darker than this (mean, 8-bit) is no data: the segment ends
     frozen_max_diff: float = 0.3  # mean |difference| to the previous frame below this: frozen video, ends
+    # estimate the rolling shutter's readout from each clip (its first kept seconds tracked with
+    # 0-50 ms candidates) and use it instead of rolling_shutter_ms; the figures report it
+    estimate_rolling_shutter: bool = False
+    estimate_frames: int = setting(60, at_least=10)  # frames the estimate tracks (6 s at the 10 Hz default)
     colmap: ColmapSettings = field(default_factory=ColmapSettings)
+
+
+def _in_span(spans: list[list[float]]):
+    return lambda t: next((k for k, (a, b) in enumerate(spans) if a - 1e-6 <= t < b), None)
+
+
+def readout_of(clip: RectifiedClip, spans: list[list[float]], cfg: OdometryConfig) -> dict:
+    """``estimate_readout`` on the clip's first ``estimate_frames`` frames inside a kept span."""
+    cal = clip.calib
+    fx, fy, cx, cy = cal["K"]
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    span_of, frames = _in_span(spans), []
+    for _, t, left, right in clip.pairs(gray=True):
+        if span_of(t) is not None:
+            frames.append((t, left, right))
+            if len(frames) >= cfg.estimate_frames:
+                break
+    row_time = grid_row_time(cal["row_time"]) if "row_time" in cal else None
+    return estimate_readout(frames, K, cal["baseline_m"], cfg, row_time)
 
 
 def track_clip(clip: RectifiedClip, spans: list[list[float]], cfg: OdometryConfig) -> tuple[list[dict], list[dict]]:
@@ -57,6 +86,7 @@ def track_clip(clip: RectifiedClip, spans: list[list[float]], cfg: OdometryConfi
     cal = clip.calib
     fx, fy, cx, cy = cal["K"]
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    row_time = grid_row_time(cal["row_time"]) if "row_time" in cal else None  # else the equirect eye's
     segments: list[dict] = []
     quality: list[dict] = []
     vo, times, prev = None, [], None
@@ -67,7 +97,7 @@ def track_clip(clip: RectifiedClip, spans: list[list[float]], cfg: OdometryConfi
             segments.append({"t": np.array(times), "poses": vo.poses_wc()[: len(times)], "end": reason})
         vo, times = None, []
 
-    span_of = lambda t: next((k for k, (a, b) in enumerate(spans) if a - 1e-6 <= t < b), None)
+    span_of = _in_span(spans)
     current_span = None
     for _, t, left, right in clip.pairs(gray=True):
         k = span_of(t)
@@ -89,8 +119,12 @@ def track_clip(clip: RectifiedClip, spans: list[list[float]], cfg: OdometryConfi
                             "reproj_px": float("nan"), "keyframe": 0, "event": why})
             continue
         if vo is None:
-            vo = StereoVO(K, cal["baseline_m"], cfg)
-        res = vo.process(left, right)
+            vo = StereoVO(K, cal["baseline_m"], cfg, row_time=row_time)
+        res = vo.process(left, right, t)
+        if res.skipped:  # too blurred to track: no pose for this frame, the segment goes on
+            quality.append({"timestamp_s": t, "segment": len(segments) + 1, "tracked": 0, "inliers": 0,
+                            "inlier_ratio": 0.0, "reproj_px": float("nan"), "keyframe": 0, "event": res.reason})
+            continue
         if not res.ok:
             close(f"{res.reason} at {t:.2f} s")
             quality.append({"timestamp_s": t, "segment": 0, "tracked": res.tracked, "inliers": res.inliers,
@@ -131,12 +165,15 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     d.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     method, extra = cfg.method, {}
+    if method == "stereo-vo" and cfg.estimate_rolling_shutter:
+        extra["rolling_shutter"] = readout_of(clip, spans, cfg)
+        cfg = dataclasses.replace(cfg, rolling_shutter_ms=extra["rolling_shutter"]["rolling_shutter_ms"])
     if method == "stereo-vo":
         segments, quality = track_clip(clip, spans, cfg)
         if cfg.fallback == "colmap" and not any(_long_enough(s, cfg) for s in segments):
             # stereo-vo kept nothing of this clip: reconstruct it with pycolmap instead
             why = "; ".join(_describe(segments)) or "nothing tracked"
-            method, extra = "colmap", {"fallback_from": f"stereo-vo: {why[:300]}"}
+            method, extra = "colmap", dict(extra, fallback_from=f"stereo-vo: {why[:300]}")
     if method == "colmap":
         segments, quality, extra["colmap"] = colmap_clip(clip, spans, cfg, d)
     seconds = time.perf_counter() - t0
@@ -157,7 +194,8 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     atomic_write_text(ws.quality_path(task.item), buf.getvalue())
     lengths = [float(np.linalg.norm(np.diff(s["poses"][:, :3, 3], axis=0), axis=1).sum()) for s in kept]
     ok_rows = [q for q in quality if q["segment"]]
-    figures = {"method": method, **extra,
+    figures = {"method": method, **extra, "rolling_shutter_ms": cfg.rolling_shutter_ms,
+               "skipped_blurred": sum(1 for q in quality if q["event"].startswith("blurred")),
                "segments": len(kept), "frames": sum(len(s["t"]) for s in kept), "length_m": round(sum(lengths), 3),
                "dropped": dropped, "ends": [s["end"] for s in segments], "fps": round(len(ok_rows) / max(seconds, 1e-6), 1),
                "median_inliers": float(np.median([q["inliers"] for q in ok_rows])) if ok_rows else 0.0,

@@ -33,7 +33,7 @@ import numpy as np
 
 from ..config import setting
 from ..geometry.camera import Pinhole
-from ..geometry.rectify import (build_map, estimate_misalignment, match_eyes, required_fov_deg, vertical_residual,
+from ..geometry.rectify import (build_map, source_coords, estimate_misalignment, match_eyes, required_fov_deg, vertical_residual,
                                 view_fits)
 from ..ledger import DONE, FAILED
 from ..manifest import Source
@@ -163,6 +163,22 @@ def _estimate(media: str, plan: ClipPlan, cfg, eyes) -> tuple[np.ndarray, dict]:
                    "inliers": mis.inliers, "frames": len(found), "epipolar_residual_deg": round(mis.residual_deg_median, 5)}
 
 
+ROW_TIME_STEP = 16  # px between the samples of calib.json's row_time grid
+
+
+def row_time_grid(eye, pin: Pinhole, rect) -> dict:
+    """Where in the sensor's readout each left-view pixel was seen: (source row + 1/2) / eye
+    height - 1/2 (-0.5 the first row, +0.5 the last), every ``ROW_TIME_STEP`` px of the view and
+    its last row and column. A rolling shutter's readout R then puts a pixel at t + value * R."""
+    _, my = source_coords(eye, pin, np.eye(3))
+    ys = np.unique(np.r_[np.arange(0, pin.height, ROW_TIME_STEP), pin.height - 1])
+    xs = np.unique(np.r_[np.arange(0, pin.width, ROW_TIME_STEP), pin.width - 1])
+    frac = (my[np.ix_(ys, xs)] + 0.5) / rect[3] - 0.5
+    return {"step_px": ROW_TIME_STEP, "x": xs.tolist(), "y": ys.tolist(),
+            "values": np.round(np.nan_to_num(frac, nan=0.0), 5).tolist(),
+            "means": "fraction of the readout, -0.5 (first sensor row) .. 0.5 (last), at pixel (x, y)"}
+
+
 def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline_m: float, preview: bool,
                  released: dict | None = None) -> dict:
     """Rectify one clip into ``out_dir`` (a fresh folder). Returns the clip's figures. ``released``:
@@ -269,6 +285,7 @@ def rectify_clip(media: str, probe: dict, plan: ClipPlan, cfg, out_dir, baseline
                                              "eye_rects")},
         "projection": {"kind": probe.get("projection", "equirect"), "mesh": probe.get("mesh")},
         "axes": "OpenCV camera axes; rectified frame = left lens frame; baseline along +x",
+        "row_time": row_time_grid(left, pin, lrect),
     })
     if missing > cfg.max_missing_frac * len(wanted):
         gone = sorted(wanted - set(written_idx))

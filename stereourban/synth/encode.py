@@ -18,9 +18,17 @@ WEBM_CODEC_IDS = {"vp9": "V_VP9", "av1": "V_AV1"}
 MATROSKA_STEREO = {"sbs": 1, "dup": 1, "tb": 3, "rl": 11, "mono": 0}
 
 
-def codec_options(codec: str, crf: int, gop: int, bitrate_kbps: int = 0) -> dict[str, str]:
-    """Encoder options: quality (or a bitrate), keyframes every ``gop`` frames, fast presets."""
+def codec_options(codec: str, crf: int, gop: int, bitrate_kbps: int = 0, stream: bool = False) -> dict[str, str]:
+    """Encoder options: quality (or a bitrate), keyframes every ``gop`` frames, fast presets; or,
+    ``stream``, the slower presets a streaming service spends on a file it serves many times
+    (VP9 "good" at cpu-used 3, SVT-AV1 preset 6), so its artefacts are the bitrate's, not a
+    realtime encoder's."""
     g = str(max(1, gop))
+    if stream and codec == "vp9":
+        return {"deadline": "good", "cpu-used": "3", "row-mt": "1", "g": g, "auto-alt-ref": "0", "lag-in-frames": "0",
+                "b": f"{bitrate_kbps}k"}
+    if stream and codec == "av1":
+        return {"preset": "6", "g": g, "b": f"{bitrate_kbps}k"}
     if codec == "h264":
         return {"crf": str(crf), "preset": "veryfast", "g": g} if not bitrate_kbps else {
             "b": f"{bitrate_kbps}k", "preset": "veryfast", "g": g}
@@ -43,12 +51,13 @@ class SourceWriter:
     """Frames (RGB uint8) in, a file out: ``container`` mp4 or webm, ``codec``, ``pix_fmt``."""
 
     def __init__(self, path: Path, width: int, height: int, fps: float, container: str = "mp4",
-                 codec: str = "h264", pix_fmt: str = "yuv420p", crf: int = 20, gop: int = 60, bitrate_kbps: int = 0):
+                 codec: str = "h264", pix_fmt: str = "yuv420p", crf: int = 20, gop: int = 60, bitrate_kbps: int = 0,
+                 stream: bool = False):
         import av
 
         self.path, self.container, self.codec = Path(path), container, codec
         self.width, self.height, self.fps = width, height, fps
-        opts = codec_options(codec, crf, gop, bitrate_kbps)
+        opts = codec_options(codec, crf, gop, bitrate_kbps, stream)
         if container == "mp4":
             from ..video.io import VideoWriter
 
@@ -93,7 +102,7 @@ class SourceWriter:
 
 def reencode(src: Path, dst: Path, container: str, codec: str, stereo: str | None, projection: bytes = b"",
              mshp: bytes = b"", bounds: tuple | None = None, crf: int = 20, gop: int = 60, bitrate_kbps: int = 0,
-             pix_fmt: str = "yuv420p") -> Path:
+             pix_fmt: str = "yuv420p", stream: bool = False) -> Path:
     """Decode ``src`` and encode it again as ``container``/``codec`` (a streaming service's copy, or
     the same pictures with other metadata): a WebM gets ``stereo`` and the ``projection`` element,
     an MP4 the st3d/sv3d boxes of ``mshp`` or ``bounds``."""
@@ -107,7 +116,8 @@ def reencode(src: Path, dst: Path, container: str, codec: str, stereo: str | Non
         w = None
         for frame in c.decode(s):
             if w is None:
-                w = SourceWriter(dst, frame.width, frame.height, fps, container, codec, pix_fmt, crf, gop, bitrate_kbps)
+                w = SourceWriter(dst, frame.width, frame.height, fps, container, codec, pix_fmt, crf, gop, bitrate_kbps,
+                                 stream)
             w.write(frame.to_ndarray(format="rgb24"))
     w.close(stereo, projection)
     if container == "mp4" and stereo and (mshp or bounds):

@@ -98,10 +98,14 @@ def heading_rotation(psi: float, pitch: float = 0.0, roll: float = 0.0) -> np.nd
     return base @ rx @ rz
 
 
-def camera_poses(plan: PathPlan, times: np.ndarray, speed: float, height: float, seed: int) -> np.ndarray:
-    """(N, 4, 4) left-eye camera-to-world poses at ``times``."""
+def camera_poses(plan: PathPlan, times: np.ndarray, speed: float, height: float, seed: int,
+                 span: tuple[float, float] | None = None) -> np.ndarray:
+    """(N, 4, 4) left-eye camera-to-world poses at ``times``. ``span`` = (first, last) frame time
+    of the video when ``times`` is a finer grid around it (sub-frame poses of a rolling shutter
+    or an exposure): the walk starts and its glances fall as they do on the frames' own grid."""
     rng = np.random.default_rng(seed + 7919)
     t = np.asarray(times, float)
+    t0, t1 = span if span is not None else ((t[0], t[-1]) if len(t) else (0.0, 0.0))
     if plan.standing:
         x = np.full_like(t, plan.start[0]) + _smooth_noise(rng, t, 0.012, 0.05, 0.4)
         y = np.full_like(t, plan.start[1]) + _smooth_noise(rng, t, 0.012, 0.05, 0.4)
@@ -116,7 +120,8 @@ def camera_poses(plan: PathPlan, times: np.ndarray, speed: float, height: float,
         v = speed * (1.0 + 0.05 * np.sin(2 * math.pi * 0.17 * t + rng.uniform(0, 6))) * m
 
         def integral(f: np.ndarray) -> np.ndarray:
-            return np.concatenate([[0.0], np.cumsum(0.5 * (f[1:] + f[:-1]) * np.diff(t))]) if len(t) > 1 else np.zeros_like(t)
+            out = np.concatenate([[0.0], np.cumsum(0.5 * (f[1:] + f[:-1]) * np.diff(t))]) if len(t) > 1 else np.zeros_like(t)
+            return out - np.interp(t0, t, out) if span is not None else out  # 0 at the first frame
 
         s = integral(v)
         x, y, psi = centreline(plan, s)
@@ -130,7 +135,7 @@ def camera_poses(plan: PathPlan, times: np.ndarray, speed: float, height: float,
         psi = psi + np.arctan(doff)  # facing along the sidestep
         z = height + 0.022 * np.cos(step) * m + _smooth_noise(rng, t, 0.004, 0.2, 1.0)  # vertical bob per step
         glance = np.zeros_like(t)
-        for tc in rng.uniform(t[0], t[-1], size=max(1, int((t[-1] - t[0]) / 8))) if len(t) > 1 else []:
+        for tc in rng.uniform(t0, t1, size=max(1, int((t1 - t0) / 8))) if len(t) > 1 else []:
             glance += math.radians(rng.uniform(-14, 14)) * np.exp(-0.5 * ((t - tc) / 0.6) ** 2)
         psi = psi + _smooth_noise(rng, t, math.radians(1.2), 0.1, 0.8) + glance
         pitch = math.radians(-4.0) + math.radians(0.6) * np.sin(step + 0.8) + _smooth_noise(rng, t, math.radians(0.7), 0.1, 0.7)

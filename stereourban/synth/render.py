@@ -9,7 +9,6 @@ markings, directional sun plus ambient light, and distance haze. Returns RGB and
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from . import textures as tx
@@ -18,6 +17,10 @@ from .scene import Box, Scene
 SKY_ZENITH = np.array([0.42, 0.6, 0.9], np.float32)
 SKY_HORIZON = np.array([0.86, 0.89, 0.93], np.float32)
 HAZE_M = 450.0
+
+
+def _radius(b: Box) -> float:
+    return float(np.linalg.norm(b.hi - b.lo) * 0.5)
 
 
 class Renderer:
@@ -35,10 +38,55 @@ class Renderer:
     def render(self, cam: object, pose: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """RGB float32 (H, W, 3) in 0..1 and range float32 (H, W) for camera-to-world ``pose``."""
         R, C = pose[:3, :3].astype(np.float32), pose[:3, 3].astype(np.float32)
-        grid = self._grid(cam)
-        H, W = grid.shape[:2]
         # world rays as three contiguous planes: the slab tests below run on 2-D arrays
-        D = np.moveaxis(grid @ R.T, -1, 0).copy()  # (3, H, W)
+        D = np.moveaxis(self._grid(cam) @ R.T, -1, 0).copy()  # (3, H, W)
+        boxes = self.scene.boxes_at(t)
+        Rt = R.T
+        spans = [cam.sphere_bounds(Rt @ ((b.lo + b.hi) * 0.5 - C), _radius(b)) for b in boxes]
+        return self._cast(cam, D, C.reshape(3, 1, 1), boxes, [(b.lo, b.hi) for b in boxes], spans)
+
+    def render_rolling(self, cam: object, pose_at, t: float, readout_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """A rolling-shutter image: row v seen at ``t + ((v + 1/2) / H - 1/2) * readout_s`` from
+        ``pose_at(time)``, a ray origin and direction per row (not a warp of a global-shutter
+        image); pedestrians move with the rows (linearly over the readout)."""
+        if readout_s <= 0:
+            return self.render(cam, pose_at(t), t)
+        grid = self._grid(cam)
+        H = grid.shape[0]
+        frac = (np.arange(H) + 0.5) / H - 0.5
+        poses = np.stack([pose_at(t + f * readout_s) for f in frac])
+        R, C = poses[:, :3, :3].astype(np.float32), poses[:, :3, 3].astype(np.float32)
+        D = np.moveaxis(grid @ R.transpose(0, 2, 1), -1, 0).copy()  # row v's rays by row v's rotation
+        Cr = np.ascontiguousarray(C.T.reshape(3, H, 1))
+        first, last = self.scene.boxes_at(t + frac[0] * readout_s), self.scene.boxes_at(t + frac[-1] * readout_s)
+        boxes = self.scene.boxes_at(t)
+        w = (frac + 0.5).astype(np.float32).reshape(1, H, 1)  # 0 at the first row, 1 at the last
+        extents, spans = [], []
+        for b0, b1, bm in zip(first, last, boxes):
+            moves = not (np.array_equal(b0.lo, b1.lo) and np.array_equal(b0.hi, b1.hi))
+            if moves and np.abs(b1.lo - b0.lo).max() > 1.0:  # a pedestrian wrapping round its beat
+                b0 = b1 = bm
+                moves = False
+            if moves:
+                extents.append(tuple(x0.astype(np.float32)[:, None, None] + (x1 - x0).astype(np.float32)[:, None, None] * w
+                                     for x0, x1 in ((b0.lo, b1.lo), (b0.hi, b1.hi))))
+            else:
+                extents.append((bm.lo, bm.hi))
+            # the pixels the box can cover from the first row's pose or the last's (motion over a
+            # readout is nearly linear), with a margin
+            ends = [cam.sphere_bounds(R[k].T @ ((x.lo + x.hi) * 0.5 - C[k]), _radius(x) * 1.02 + 0.02)
+                    for k, x in ((0, b0), (-1, b1))]
+            ends = [e for e in ends if e is not None]
+            spans.append(None if not ends else (max(min(e[0] for e in ends) - 2, 0), min(max(e[1] for e in ends) + 2, H),
+                                                max(min(e[2] for e in ends) - 2, 0),
+                                                min(max(e[3] for e in ends) + 2, grid.shape[1])))
+        return self._cast(cam, D, Cr, boxes, extents, spans)
+
+    def _cast(self, cam, D, C, boxes: list[Box], extents, spans) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest hits of rays ``D`` (3, H, W) from origins ``C`` (3, 1 or H, 1) against the ground
+        and each box (its lo / hi, constant or per row (3, H, 1), inside its pixel span)."""
+        H, W = D.shape[1:]
+        per_row = C.shape[1] > 1
         with np.errstate(divide="ignore"):
             inv = 1.0 / D
         tbest = np.full((H, W), np.inf, np.float32)
@@ -46,23 +94,21 @@ class Renderer:
         axis = np.full((H, W), 2, np.int8)
 
         g = D[2] < -1e-6
-        tbest[g] = -C[2] / D[2][g]
+        tbest[g] = (np.broadcast_to(-C[2], (H, W))[g] if per_row else -C[2, 0, 0]) / D[2][g]
         hit[g] = -2
 
-        boxes = self.scene.boxes_at(t)
-        Rt = R.T
-        for k, b in enumerate(boxes):
-            centre = (b.lo + b.hi) * 0.5
-            radius = float(np.linalg.norm(b.hi - b.lo) * 0.5)
-            bounds = cam.sphere_bounds(Rt @ (centre - C), radius)
+        for k, ((lo, hi), bounds) in enumerate(zip(extents, spans)):
             if bounds is None:
                 continue
             v0, v1, u0, u1 = bounds
             tn, tf = [], []
             for a in range(3):
                 ia = inv[a, v0:v1, u0:u1]
-                t0 = (np.float32(b.lo[a]) - C[a]) * ia
-                t1 = (np.float32(b.hi[a]) - C[a]) * ia
+                Ca = C[a, v0:v1] if per_row else C[a, 0, 0]
+                la = lo[a, v0:v1] if lo.ndim == 3 else np.float32(lo[a])
+                ha = hi[a, v0:v1] if hi.ndim == 3 else np.float32(hi[a])
+                t0 = (la - Ca) * ia
+                t1 = (ha - Ca) * ia
                 tn.append(np.minimum(t0, t1))
                 tf.append(np.maximum(t0, t1))
             tnear = np.maximum(np.maximum(tn[0], tn[1]), tn[2])
@@ -77,7 +123,8 @@ class Renderer:
             axis[v0:v1, u0:u1][m] = np.where(tn[0][m] == tm, 0, np.where(tn[1][m] == tm, 1, 2))
 
         rgb = np.empty((H, W, 3), np.float32)
-        self._shade(rgb, D, C, tbest, hit, axis, boxes, cam)
+        origin = np.broadcast_to(C, (3, H, W)).reshape(3, -1) if per_row else C[:, 0, 0]
+        self._shade(rgb, D, origin, tbest, hit, axis, boxes, cam)
         return rgb, tbest
 
     # ------------------------------------------------------------------ shading
@@ -96,6 +143,8 @@ class Renderer:
             return
         dx, dy, dz = D[0].ravel()[idx], D[1].ravel()[idx], D[2].ravel()[idx]
         tt = tbest.ravel()[idx]
+        if C.ndim == 2:  # an origin per pixel (a rolling shutter's rows)
+            C = C[:, idx]
         px, py, pz = C[0] + dx * tt, C[1] + dy * tt, C[2] + dz * tt
         hk = hk_all[idx]
         ax = axis.ravel()[idx]

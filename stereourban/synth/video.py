@@ -81,6 +81,15 @@ class SynthConfig:
     mirror: bool = False  # the world mirrored east-west: the side street on the left, a left turn
     detours: list[list[float]] = field(default_factory=list)  # [metres along, offset m to the right]: an obstacle on the walker's line
     pauses: list[list[float]] = field(default_factory=list)  # [start s, duration s]: the walker stops (a kerb, a light)
+    # the camera's nuisances (all off by default; rig.json and exposure.csv record them)
+    rolling_shutter_ms: float = 0.0  # readout: row v of each eye exposed at t + ((v + 1/2)/H - 1/2) R, both eyes together
+    exposure_ms: float = 0.0  # motion blur: the mean of sub-frame renders spread over the exposure
+    exposure_samples: int = 0  # sub-frame renders per frame for the blur (0: one per 2 ms, odd, at least 3)
+    exposure_steps: int = 0  # auto-exposure hunting: this many gain steps of 10-30 % over the walk, each eased over 0.3 s
+    white_balance_steps: int = 0  # white-balance steps: per-channel gains of up to +-6 %, eased the same way
+    eye_colour: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])  # the right eye's fixed RGB gain (beside the 3.5 % exposure gap)
+    stream_mbps_4k: float = 0.0  # > 0: re-encoded as a streaming service serves it, this bitrate at 3840x2160 30 fps (scaled by pixel rate)
+    stream_codec: str = "vp9"  # the re-encode's codec: vp9 or av1 (the master is ``codec`` at ``crf``)
 
     def validate(self) -> None:
         if self.preset not in PRESETS:
@@ -97,7 +106,16 @@ class SynthConfig:
                              ("codec", ("h264", "hevc", "av1", "vp9")), ("pix_fmt", PIX_FMTS)):
             if getattr(self, key) not in allowed:
                 raise ConfigError(f"unknown {key} {getattr(self, key)!r} (choose from {', '.join(allowed)})")
-        if self.container == "webm" and self.codec not in ("vp9", "av1"):
+        if self.stream_codec not in ("vp9", "av1"):
+            raise ConfigError(f"unknown stream_codec {self.stream_codec!r} (choose from vp9, av1)")
+        if min(self.rolling_shutter_ms, self.exposure_ms, self.stream_mbps_4k, self.exposure_samples,
+               self.exposure_steps, self.white_balance_steps) < 0:
+            raise ConfigError("the nuisances (rolling_shutter_ms, exposure_ms, stream_mbps_4k, steps) cannot be negative")
+        if self.exposure_ms >= 1000.0 / self.fps or self.rolling_shutter_ms >= 1000.0 / self.fps:
+            raise ConfigError(f"exposure_ms and rolling_shutter_ms must be shorter than a frame ({1000.0 / self.fps:.1f} ms)")
+        if len(self.eye_colour) != 3 or not all(0.5 <= g <= 2.0 for g in self.eye_colour):
+            raise ConfigError("eye_colour needs three gains (R, G, B) of 0.5-2")
+        if self.container == "webm" and self.codec not in ("vp9", "av1") and not self.stream_mbps_4k:
             raise ConfigError(f"a WebM holds VP9 or AV1, not {self.codec}")
         if self.projection == "fisheye" and self.meta == "equi":
             raise ConfigError("fisheye eyes have no equi box: use meta mesh (a fisheye mesh) or none")
@@ -112,6 +130,23 @@ class SynthConfig:
                 raise ConfigError(f"{key}: each entry is a pair of numbers")
         if any(not 0.3 <= abs(off) <= 1.2 for _, off in self.detours):
             raise ConfigError("detours: an offset of 0.3-1.2 m each (the walker stays on the sidewalk)")
+
+    @property
+    def sub_frame(self) -> bool:
+        """Whether frames are rendered from sub-frame poses (a rolling shutter, an exposure)."""
+        return self.rolling_shutter_ms > 0 or self.exposure_ms > 0
+
+    @property
+    def blur_samples(self) -> int:
+        if self.exposure_ms <= 0:
+            return 1
+        return self.exposure_samples or max(3, int(round(self.exposure_ms / 2)) | 1)
+
+    @property
+    def stream_kbps(self) -> int:
+        """The re-encode's bitrate: ``stream_mbps_4k`` per 3840 x 2160 x 30 pixels a second."""
+        w, h = self.frame_size
+        return int(round(self.stream_mbps_4k * 1000 * (w * h * self.fps) / (3840 * 2160 * 30)))
 
     @property
     def n_frames(self) -> int:
@@ -186,6 +221,20 @@ def rig_transform(cfg: SynthConfig) -> np.ndarray:
     return make_pose(rot_xyz_deg(cfg.misalignment_deg), np.array([cfg.baseline_m, 0.0, 0.0]))
 
 
+def fine_poses(cfg: SynthConfig, step_s: float = 0.0005) -> tuple[np.ndarray, np.ndarray]:
+    """Left-eye GT poses on a grid of at most ``step_s`` that holds every frame time, half a frame
+    beyond the first and last (the walk exactly as the frames see it: ``camera_poses``' span):
+    (times, poses) for sub-frame renders."""
+    plan, _ = _plan(cfg)
+    k = max(2, math.ceil(1.0 / cfg.fps / step_s))
+    last = (cfg.n_frames - 1) / cfg.fps
+    times = np.arange(-(k // 2), (cfg.n_frames - 1) * k + k // 2 + 1) / (cfg.fps * k)
+    left = camera_poses(plan, times, cfg.speed_mps, cfg.camera_height_m, cfg.seed, span=(0.0, last))
+    if cfg.mirror:
+        left = MIRROR @ left @ MIRROR
+    return times, left
+
+
 def trajectory(cfg: SynthConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Timestamps (frame / fps), left and right eye camera-to-world poses (the ground truth; a
     mirrored walk's in the mirrored world)."""
@@ -212,7 +261,46 @@ def _init_worker(cfg_dict: dict) -> None:
     left, right = render_poses(cfg, left, right)
     eye = eye_model(cfg)
     _W.update(cfg=cfg, renderer=Renderer(scene), times=times, left=left, right=right, eye=eye,
-              inside=eye.inside() if isinstance(eye, Fisheye) else None)
+              inside=eye.inside() if isinstance(eye, Fisheye) else None, gains=colour_gains(cfg, times))
+    if cfg.sub_frame:
+        ft, fl = fine_poses(cfg)
+        fl, fr = render_poses(cfg, fl, fl @ rig_transform(cfg))
+        _W.update(fine_t=ft, fine=(fl, fr))
+
+
+def _pose_at(k: int):
+    """Eye k's render pose at any time of the walk (the nearest of the fine grid, 0.25 ms away at most)."""
+    ft, poses = _W["fine_t"], _W["fine"][k]
+    step = ft[1] - ft[0]
+    return lambda t: poses[int(np.clip(round((t - ft[0]) / step), 0, len(ft) - 1))]
+
+
+def colour_gains(cfg: SynthConfig, times: np.ndarray) -> np.ndarray | None:
+    """Per frame RGB gains of the auto exposure and white balance (N, 3); None when they hold still.
+    Steps at random times (the seed's), each eased over 0.3 s: a camera hunting for exposure."""
+    if not cfg.exposure_steps and not cfg.white_balance_steps:
+        return None
+    rng = np.random.default_rng([cfg.seed, 4099])
+    out = np.ones((len(times), 3))
+
+    def steps(n: int, draw) -> np.ndarray:
+        g = np.ones((len(times), 3))
+        level = np.ones(3)
+        for ts in np.sort(rng.uniform(0.3, max(0.4, cfg.seconds - 0.3), n)):
+            new = level * draw()
+            ease = np.clip((times - ts) / 0.3, 0, 1)
+            ease = (0.5 - 0.5 * np.cos(math.pi * ease))[:, None]
+            g = g * (1 + ease * (new / level - 1))
+            level = new
+        return g
+
+    def exposure() -> np.ndarray:  # up or down, more often back towards 1
+        f = rng.uniform(1.1, 1.3)
+        return np.full(3, f if rng.random() < 0.5 else 1 / f)
+
+    out *= steps(cfg.exposure_steps, exposure)
+    out *= steps(cfg.white_balance_steps, lambda: rng.uniform(0.94, 1.06, 3))
+    return out
 
 
 def eye_model(cfg: SynthConfig):
@@ -232,13 +320,20 @@ def _render_frame(i: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | N
     for k, pose in enumerate((_W["left"][i], _W["right"][i])):
         if cfg.layout in ("mono", "dup") and k == 1:
             break
-        rgb, rng_m = r.render(_W["eye"], pose, t)
+        if cfg.sub_frame:
+            rgb, rng_m = _exposed(r, k, t)
+        else:
+            rgb, rng_m = r.render(_W["eye"], pose, t)
         if cfg.mirror:
             rgb, rng_m = rgb[:, ::-1], rng_m[:, ::-1]
         if _W["inside"] is not None:  # a fisheye lens images a circle; the rest of the sensor is dark
             rgb[~_W["inside"]] = 0.0
             rng_m = np.where(_W["inside"], rng_m, np.inf)
         gain = np.float32(1.0 if k == 0 else 1.035)  # the two lenses never expose quite alike
+        if k == 1 and cfg.eye_colour != [1.0, 1.0, 1.0]:
+            rgb = rgb * np.asarray(cfg.eye_colour, np.float32)
+        if _W["gains"] is not None:
+            rgb = rgb * _W["gains"][i].astype(np.float32)
         img = rgb * (255.0 * gain)
         img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(cfg.noise_sigma)
         eyes.append(np.clip(img, 0, 255).astype(np.uint8))
@@ -255,6 +350,22 @@ def _render_frame(i: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | N
         frame = eyes[0]
     depth = (ranges[0], ranges[1] if len(ranges) > 1 else ranges[0]) if want_depth else None
     return np.ascontiguousarray(frame), depth
+
+
+def _exposed(r: Renderer, k: int, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """Eye k at frame time t through the camera: the mean of ``blur_samples`` rolling-shutter
+    renders spread over the exposure (the range is the middle one's)."""
+    cfg: SynthConfig = _W["cfg"]
+    n, E, R = cfg.blur_samples, cfg.exposure_ms / 1000.0, cfg.rolling_shutter_ms / 1000.0
+    pose_at = _pose_at(k)
+    acc, mid = None, None
+    for j in range(n):
+        ts = t + ((j + 0.5) / n - 0.5) * E
+        rgb, rng_m = r.render_rolling(_W["eye"], pose_at, ts, R)
+        acc = rgb if acc is None else acc + rgb
+        if j == n // 2:
+            mid = rng_m
+    return acc / np.float32(n), mid
 
 
 def _metadata(cfg: SynthConfig) -> tuple[bytes, tuple | None]:
@@ -283,10 +394,15 @@ def render_video(cfg: SynthConfig, out_dir: str | Path, name: str, jobs: int = 2
     cfg_dict = dataclasses.asdict(cfg)
     times, left, right = trajectory(cfg)
     width, height = cfg.frame_size
+    gop = max(1, int(round(cfg.gop_s * cfg.fps)))
     with atomic_dir(gt_dir) as gt, atomic_path(mp4) as tmp:
         (gt / "depth").mkdir()
-        writer = SourceWriter(tmp, width, height, cfg.fps, cfg.container, cfg.codec, cfg.pix_fmt, cfg.crf,
-                              max(1, int(round(cfg.gop_s * cfg.fps))), cfg.bitrate_kbps)
+        # a streamed copy: the camera's master (``codec`` at ``crf``, kept beside the ground truth)
+        # is what gets re-encoded, so the file carries two generations of loss as YouTube's does
+        master = gt / f"master.{cfg.container if not cfg.stream_mbps_4k else 'mp4'}"
+        writer = SourceWriter(master if cfg.stream_mbps_4k else tmp, width, height, cfg.fps,
+                              cfg.container if not cfg.stream_mbps_4k else "mp4", cfg.codec, cfg.pix_fmt, cfg.crf,
+                              gop, cfg.bitrate_kbps)
         bar = tqdm(total=cfg.n_frames, desc=f"render {name}", unit="frame", disable=not progress, file=sys.stderr)
 
         def consume(i: int, frame: np.ndarray, depth) -> None:
@@ -306,7 +422,17 @@ def render_video(cfg: SynthConfig, out_dir: str | Path, name: str, jobs: int = 2
                     consume(i, frame, depth)
         stereo = {"sbs": "sbs", "rl": "rl", "tb": "tb", "dup": "sbs", "mono": "mono"}[cfg.layout]
         mshp, bounds = _metadata(cfg)
-        if cfg.container == "webm":
+        if cfg.stream_mbps_4k:
+            from .encode import reencode
+
+            writer.close(None)
+            proj = (matroska.projection_element(3, mshp) if mshp else
+                    matroska.projection_element(1, spherical.equi_payload(bounds)) if bounds else b"")
+            meta = cfg.meta != "none"
+            reencode(master, tmp, cfg.container, cfg.stream_codec, stereo if meta else None, proj if meta else b"",
+                     mshp, bounds, gop=gop, bitrate_kbps=cfg.stream_kbps, pix_fmt=cfg.pix_fmt, stream=True)
+            master.unlink()
+        elif cfg.container == "webm":
             proj = (matroska.projection_element(3, mshp) if mshp else
                     matroska.projection_element(1, spherical.equi_payload(bounds)) if bounds else b"")
             writer.close(stereo if cfg.meta != "none" else None, proj)
@@ -333,8 +459,25 @@ def render_video(cfg: SynthConfig, out_dir: str | Path, name: str, jobs: int = 2
             "depth": "range along each ray in metres (float16, inf = sky), left and right eye",
             "config": cfg_dict,
             "renderer": RENDERER_VERSION,
+            "nuisances": nuisances(cfg),
         })
+        gains = colour_gains(cfg, times)
+        if gains is not None:
+            np.savetxt(gt / "exposure.csv", np.column_stack([times, gains]), fmt="%.6f", delimiter=",",
+                       header="timestamp_s,gain_r,gain_g,gain_b (both eyes; the right eye also has eye_colour x 1.035)",
+                       comments="")
     return mp4
+
+
+def nuisances(cfg: SynthConfig) -> dict:
+    """What the camera did to the pictures, as the ground truth records it."""
+    return {"rolling_shutter_ms": cfg.rolling_shutter_ms,
+            "row_time": "row v of each eye at t + ((v + 0.5) / eye_height - 0.5) * rolling_shutter_ms; the poses are the middle row's",
+            "exposure_ms": cfg.exposure_ms, "exposure_samples": cfg.blur_samples,
+            "exposure_steps": cfg.exposure_steps, "white_balance_steps": cfg.white_balance_steps,
+            "right_eye_gain_rgb": [round(1.035 * g, 6) for g in cfg.eye_colour],
+            "stream": {"codec": cfg.stream_codec, "mbps_4k": cfg.stream_mbps_4k, "kbps": cfg.stream_kbps}
+            if cfg.stream_mbps_4k else None}
 
 
 def load_rig(gt_dir: str | Path) -> dict:

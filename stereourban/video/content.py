@@ -27,6 +27,15 @@ def gray_small(img: np.ndarray, max_w: int = 640) -> np.ndarray:
     return g
 
 
+def _balanced_to(img: np.ndarray, ref: np.ndarray, most: float = 1.25) -> np.ndarray:
+    """``img`` with each channel's mean moved to ``ref``'s, by a gain of at most ``most`` either
+    way: two lenses' exposure and white balance differ by a few percent per channel, which moves
+    the hue of every near-grey pixel by many bins; unrelated pictures differ by far more."""
+    f = img.astype(np.float32)
+    gain = ref.reshape(-1, 3).astype(np.float32).mean(0) / np.maximum(f.reshape(-1, 3).mean(0), 1.0)
+    return np.clip(f * np.clip(gain, 1 / most, most), 0, 255).astype(np.uint8)
+
+
 def stereo_evidence(left: np.ndarray, right: np.ndarray) -> dict[str, float]:
     """How much two eye images look like a stereo pair of one scene.
 
@@ -34,13 +43,14 @@ def stereo_evidence(left: np.ndarray, right: np.ndarray) -> dict[str, float]:
     L's own mean one-pixel-shift difference: ~0 for one picture twice, whatever compression
     added; several for a real pair, whose near structure shifts by pixels), the correlation
     of the eyes' hue-saturation
-    histograms (two eyes of one scene have nearly the same colours; works without texture),
+    histograms, the right's colour balanced to the left's (two eyes of one scene have nearly the
+    same colours up to their white balance; works without texture),
     the fraction of left ORB features matched in the right eye with a stereo-like shift
     (|dy| small, dx not strongly negative), and the 90th percentile of |dx| of those matches
     (0 for one picture twice).
     """
     hist = []
-    for img in (left, right):
+    for img in (left, _balanced_to(right, left) if right.ndim == 3 and left.ndim == 3 else right):
         hsv = cv2.cvtColor(np.ascontiguousarray(img[::4, ::4]), cv2.COLOR_RGB2HSV) if img.ndim == 3 else None
         if hsv is None:
             hist.append(cv2.calcHist([np.ascontiguousarray(img[::4, ::4])], [0], None, [32], [0, 256]))
