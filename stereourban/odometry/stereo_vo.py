@@ -258,16 +258,17 @@ class StereoVO:
         self.sharp.append(sh)
         return ""
 
-    def _refine(self, T_cw: np.ndarray, obj: np.ndarray, img: np.ndarray, t: float) -> np.ndarray:
+    def _refine(self, T_cw: np.ndarray, obj: np.ndarray, img: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """The rolling-shutter pose: each match seen at its row's time through the frame's motion,
-        which is itself the backward difference to the last pose (twice: pose, then motion)."""
+        which is itself the backward difference to the last pose (twice: pose, then motion).
+        Returns the pose and the matches' reprojection errors (px) under the final motion."""
         tau = self._tau(img)
         for _ in range(2):
             if self.history:
                 t_prev, T_prev = self.history[-1]
                 self.twist = _log_twist(T_cw @ _inv(T_prev), max(t - t_prev, 1e-6))
-            T_cw, _ = refine_pose(self.K, T_cw, obj, img, motion_at(self.twist, tau))
-        return T_cw
+            T_cw, err = refine_pose(self.K, T_cw, obj, img, motion_at(self.twist, tau))
+        return T_cw, err
 
     def _step_twist(self) -> None:
         """Once a frame after a keyframe is tracked, the keyframe's motion becomes the central
@@ -319,14 +320,12 @@ class StereoVO:
         T_cw[:3, :3], _ = cv2.Rodrigues(rvec)
         T_cw[:3, 3] = tvec.ravel()
         if self.readout > 0:
-            T_cw = self._refine(T_cw, obj[inl], img[inl], t)
-            Rd, td = motion_at(self.twist, self._tau(img[inl]))
-            Xc = (Rd @ (obj[inl] @ T_cw[:3, :3].T + T_cw[:3, 3])[:, :, None])[:, :, 0] + td
-            proj = Xc[:, :2] / Xc[:, 2:] * self.K[[0, 1], [0, 1]] + self.K[:2, 2]
+            T_cw, err = self._refine(T_cw, obj[inl], img[inl], t)
         else:
-            proj = cv2.projectPoints(obj[inl], cv2.Rodrigues(T_cw[:3, :3])[0], T_cw[:3, 3], self.K, None)[0].reshape(-1, 2)
+            proj = cv2.projectPoints(obj[inl], rvec, tvec, self.K, None)[0].reshape(-1, 2)
+            err = np.linalg.norm(proj - img[inl], axis=1)
             self.twist = _log_twist(T_cw @ _inv(self.last_T_cw), max(t - t_prev, 1e-6))
-        reproj = float(np.median(np.linalg.norm(proj - img[inl], axis=1)))
+        reproj = float(np.median(err))
         self.last_T_cw = T_cw
         self.history = (self.history + [(t, T_cw)])[-3:]
         self._step_twist()

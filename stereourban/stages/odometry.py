@@ -66,27 +66,31 @@ def _in_span(spans: list[list[float]]):
     return lambda t: next((k for k, (a, b) in enumerate(spans) if a - 1e-6 <= t < b), None)
 
 
+def _camera(cal: dict):
+    """(K, row_time) of a clip's calibration; row_time None (the equirect eye's) for clips
+    rectified before calib.json had its ``row_time`` grid."""
+    fx, fy, cx, cy = cal["K"]
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    return K, grid_row_time(cal["row_time"]) if "row_time" in cal else None
+
+
 def readout_of(clip: RectifiedClip, spans: list[list[float]], cfg: OdometryConfig) -> dict:
     """``estimate_readout`` on the clip's first ``estimate_frames`` frames inside a kept span."""
     cal = clip.calib
-    fx, fy, cx, cy = cal["K"]
-    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    K, row_time = _camera(cal)
     span_of, frames = _in_span(spans), []
     for _, t, left, right in clip.pairs(gray=True):
         if span_of(t) is not None:
             frames.append((t, left, right))
             if len(frames) >= cfg.estimate_frames:
                 break
-    row_time = grid_row_time(cal["row_time"]) if "row_time" in cal else None
     return estimate_readout(frames, K, cal["baseline_m"], cfg, row_time)
 
 
 def track_clip(clip: RectifiedClip, spans: list[list[float]], cfg: OdometryConfig) -> tuple[list[dict], list[dict]]:
     """Segments (timestamps, poses, end reason) and per-frame quality rows for the kept spans."""
     cal = clip.calib
-    fx, fy, cx, cy = cal["K"]
-    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-    row_time = grid_row_time(cal["row_time"]) if "row_time" in cal else None  # else the equirect eye's
+    K, row_time = _camera(cal)
     segments: list[dict] = []
     quality: list[dict] = []
     vo, times, prev = None, [], None
