@@ -47,7 +47,7 @@ def _render_set(job: tuple[str, str]) -> str:
     from stereourban.geometry.camera import Pinhole
     from stereourban.geometry.poses import make_pose
     from stereourban.synth.render import Renderer
-    from stereourban.synth.video import SynthConfig, fine_poses, make_scene
+    from stereourban.synth.video import SynthConfig, fine_poses, make_scene, render_poses
 
     cv2.setNumThreads(1)
     walk, name = job
@@ -58,7 +58,8 @@ def _render_set(job: tuple[str, str]) -> str:
     cfg = SynthConfig(seconds=VIEW["seconds"], fps=30.0, **WALKS[walk])
     scene, _ = make_scene(cfg)
     ft, left = fine_poses(cfg)
-    right = left @ make_pose(np.eye(3), np.array([cfg.baseline_m, 0.0, 0.0]))
+    # a mirrored walk: mirrored cameras in the scene as built, their images flipped (as synth does)
+    left, right = render_poses(cfg, left, left @ make_pose(np.eye(3), np.array([cfg.baseline_m, 0.0, 0.0])))
     step = ft[1] - ft[0]
     at = lambda P: (lambda t: P[int(round((t - ft[0]) / step))])
     cam = Pinhole.from_hfov(VIEW["width"], VIEW["height"], VIEW["hfov_deg"])
@@ -69,7 +70,8 @@ def _render_set(job: tuple[str, str]) -> str:
     for i, t in enumerate(times):
         for e, P in enumerate((left, right)):
             acc = sum(r.render_rolling(cam, at(P), t + ((j + 0.5) / n - 0.5) * exposure, readout)[0] for j in range(n))
-            frames[i, e] = np.clip(acc / n * 255, 0, 255).astype(np.uint8)
+            img = np.clip(acc / n * 255, 0, 255).astype(np.uint8)
+            frames[i, e] = img[:, ::-1] if cfg.mirror else img
     tmp = out.with_suffix(".tmp.npy")
     np.save(tmp, frames)
     tmp.rename(out)

@@ -53,7 +53,11 @@ def render(synth_dir):
 
     def _render(name: str, **kw) -> Path:
         if name not in cache:
-            cache[name] = render_video(small(**kw), synth_dir, name, jobs=1, progress=False)
+            cfg = small(**kw)
+            # the tests run one at a time: a render of more than ~10 960-px frames takes both cores
+            # (the same frames, in order: the output does not depend on the worker count)
+            big = cfg.n_frames * cfg.eye_width * cfg.eye_height > 10 * 960 * 960
+            cache[name] = render_video(cfg, synth_dir, name, jobs=2 if big else 1, progress=False)
         return cache[name]
 
     return _render

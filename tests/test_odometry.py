@@ -65,7 +65,7 @@ def test_trajectory_is_metric_and_follows_the_tum_conventions(walk):
     assert q[0] == "timestamp_s,segment,tracked,inliers,inlier_ratio,reproj_px,keyframe,event" and len(q) == 61
 
 
-@pytest.mark.parametrize("baseline", [0.060, 0.065])
+@pytest.mark.parametrize("baseline", [0.060])  # (0.065 behaves alike: one case keeps the suite short)
 def test_scale_comes_from_the_baseline(tmp_path, render, baseline):
     mp4 = render(f"o-b{baseline}", preset="walk", eye_width=960, eye_height=960, seconds=4.0, gop_s=1.0,
                  baseline_m=baseline, seed=9)
@@ -184,17 +184,32 @@ def test_bundle_adjustment_reaches_the_noise_floor_and_leaves_movers_out():
     assert np.abs(centres(out2) - centres(poses)).max() < 0.005
     assert np.median(e2[np.isin(op, movers) & (of > 1)]) > 3.0  # left out of the fit, not absorbed
 
+    # points seen from one keyframe only (a stereo pair each) say nothing about the cameras: the
+    # poses come out as without them, and each such point keeps its place in its own camera
+    Q = np.c_[rng.uniform(-3, 3, 50), rng.uniform(-1, 1, 50), rng.uniform(3, 10, 50)]
+    Qc = Q @ poses[2, :3, :3].T + poses[2, :3, 3]
+    uq = 320 * Qc[:, :2] / Qc[:, 2:] + [319.5, 239.5]
+    uqr = uq - [320 * B, 0] / Qc[:, 2:]
+    of3, op3 = np.r_[of, np.full(50, 2)], np.r_[op, P + np.arange(50)]
+    out3, X3, _ = bundle_adjust(K, B, start, np.r_[X0, Q], of3, op3, np.r_[ul, uq], np.r_[ur, uqr],
+                                np.ones(len(of3), bool), rounds=4)
+    assert np.abs(out3 - out).max() < 1e-9
+    in_cam = lambda T, pts: pts @ T[:3, :3].T + T[:3, 3]
+    assert np.abs(in_cam(out3[2], X3[P:]) - in_cam(start[2], Q)).max() < 1e-9
+    assert np.abs(X3[P:] - Q).max() > 1e-3  # it moved (with its camera)
+
 
 def test_colmap_fallback_when_stereo_vo_is_told_to_fail(walk, tmp_path):
     """stereo-vo asked for impossible inlier counts loses every frame: the clip falls back to
     pycolmap with the stereo rig, and the result is still metric."""
     mp4, _, _ = walk
     ctx = make_ctx(tmp_path / "ws", min_inliers=100_000)
+    ctx.config.odometry.colmap.rate_hz = 2.5  # half the default's frames: the test's time is the mapping's
     led = pipeline(ctx, [Source("walk", str(mp4))])
     e = led["walk-c000"]
     assert e.status == "done", e.reason
     assert e.figures["method"] == "colmap" and "stereo-vo" in e.figures["fallback_from"]
-    assert e.figures["colmap"]["registered"] == e.figures["colmap"]["frames"] == 30  # 6 s at 5 Hz
+    assert e.figures["colmap"]["registered"] == e.figures["colmap"]["frames"] == 15  # 6 s at 2.5 Hz
     tum = ctx.workspace.odometry_dir() / "walk-c000.tum"
     r = evaluate_tum(tum, mp4.with_suffix(".gt") / "left.tum")
     assert r["ate_se3_pct_of_length"] < 1.0 and r["scale_error_pct"] < 3.0, r

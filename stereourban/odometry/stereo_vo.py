@@ -24,6 +24,11 @@ from ..geometry.poses import invert_pose as _inv
 from ..video.image import match_brightness, track_lk as _lk
 from .ba import bundle_adjust, motion_at, refine_pose
 
+# LK pyramid levels above the image where the start is predicted: tracking from the constant-
+# velocity pose (a turn's surprise is tens of pixels), stereo from the map's depth (a pixel or
+# two). Without a prediction (new corners' stereo) LK's default 3. Each level costs ~15 %.
+LEVELS_TRACK, LEVELS_STEREO = 2, 1
+
 
 
 @dataclass
@@ -32,6 +37,9 @@ class VOSettings:
     extends this class), so every one of them can be set from TOML."""
 
     features: int = setting(800, at_least=8)  # target number of tracked features, spread over the grid
+    # Lucas-Kanade window side (px) for tracking and stereo: 15 measured as accurate as 21 on the
+    # benchmark's walks and a fifth faster
+    lk_window: int = setting(15, at_least=5, at_most=41)
     grid: list[int] = setting(factory=lambda: [8, 6], at_least=1)  # feature buckets (columns, rows)
     min_disparity_px: float = setting(1.0, above=0)  # stereo points nearer than f * B / this only
     pnp_reproj_px: float = setting(1.5, above=0)  # RANSAC inlier threshold
@@ -71,6 +79,7 @@ class _Keyframe:
     has_r: np.ndarray
     twist: np.ndarray  # the camera's motion at the keyframe (rad/s, m/s, camera frame)
     tau: np.ndarray  # each observation's row time, seconds from the frame's pose
+    new: tuple = ()  # (ids, left px, right px) of the stereo points triangulated here
 
 
 def equirect_row_time(K: np.ndarray):
@@ -112,7 +121,8 @@ def sharpness(img: np.ndarray) -> float:
     """Variance of the Laplacian over the image's variance, at half size: falls with motion blur,
     not with an exposure or gain change."""
     small = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
-    return float(cv2.Laplacian(small, cv2.CV_32F).var()) / max(float(small.var()), 1.0)
+    lap_sd, img_sd = cv2.meanStdDev(cv2.Laplacian(small, cv2.CV_32F))[1], cv2.meanStdDev(small)[1]
+    return float(lap_sd[0, 0]) ** 2 / max(float(img_sd[0, 0]) ** 2, 1.0)
 
 
 class StereoVO:
@@ -139,25 +149,39 @@ class StereoVO:
         self.last_T_cw = np.eye(4)
 
     # ------------------------------------------------------------------ stereo features
-    def _stereo(self, left: np.ndarray, right: np.ndarray, uv: np.ndarray):
-        """Right-view matches of left pixels along the row; (uv_r, ok)."""
+    def _stereo(self, left: np.ndarray, right: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None):
+        """Right-view matches of left pixels along the row; (uv_r, ok). ``z``: the depths the map
+        predicts (tracked points), whose disparity puts LK's start within a pixel or two."""
         if len(uv) == 0:
             return np.zeros((0, 2)), np.zeros(0, bool)
-        uv_r, ok = _lk(left, right, uv)
+        if z is None:
+            uv_r, ok = _lk(left, right, uv, win=self.s.lk_window)
+        else:
+            guess = uv - np.stack([self.K[0, 0] * self.B / np.maximum(z, 1e-3), np.zeros(len(uv))], 1)
+            uv_r, ok = _lk(left, right, uv, guess=guess, levels=LEVELS_STEREO, win=self.s.lk_window)
         d = uv[:, 0] - uv_r[:, 0]
         ok &= (np.abs(uv[:, 1] - uv_r[:, 1]) < 0.7) & (d > self.s.min_disparity_px) & (d < 0.5 * left.shape[1])
         return uv_r, ok
 
     def _triangulate(self, uv: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
-        """Points in the frame's camera. Both eyes read a row at the same time, so a stereo pair
-        triangulates exactly in the camera of its row's time, at most a few centimetres from the
-        frame's (middle row's) camera; the bundle adjustment, which sees each observation at its
-        row's time, moves it from there. (Moving it back with the keyframe's motion at once, which
-        is then only the backward difference, measured worse on the benchmark's three walks:
-        worst scale error 0.61 % against 0.29 %.)"""
+        """Points in the camera of their rows' time. Both eyes read a row at the same time, so a
+        stereo pair triangulates exactly there, at most a few centimetres from the frame's (middle
+        row's) camera. A keyframe's new points are moved to its pose by its motion at once (the
+        backward difference, ``_place_new``), and again once the next frame gives that motion as a
+        central difference (``_step_twist``); with the first move alone the crowd walk's scale
+        error was 0.61 %, with the second too 0.34 % (the benchmark's view walks)."""
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
         z = fx * self.B / (uv[:, 0] - uv_r[:, 0])
         return np.stack([(uv[:, 0] - cx) * z / fx, (uv[:, 1] - cy) * z / fy, z], axis=1)
+
+    def _predict(self, T_cw: np.ndarray) -> np.ndarray:
+        """Where the tracked landmarks fall in a camera at ``T_cw`` (their last pixel where behind it)."""
+        Xc = self.points[self.track_ids] @ T_cw[:3, :3].T + T_cw[:3, 3]
+        z = np.maximum(Xc[:, 2], 1e-3)
+        uv = np.stack([self.K[0, 0] * Xc[:, 0] / z + self.K[0, 2], self.K[1, 1] * Xc[:, 1] / z + self.K[1, 2]], 1)
+        bad = (Xc[:, 2] < 0.1) | ~np.isfinite(uv).all(1)
+        uv[bad] = self.track_uv[bad]
+        return uv
 
     def _tau(self, uv: np.ndarray) -> np.ndarray:
         """Row times (s from the frame's pose) of pixels."""
@@ -172,8 +196,8 @@ class StereoVO:
         gx, gy = self.s.grid
         per_cell = max(4, self.s.features // (gx * gy))
         mask = np.full((h, w), 255, np.uint8)
-        for u, v in existing.astype(int):
-            cv2.circle(mask, (int(u), int(v)), 8, 0, -1)
+        for u, v in existing.astype(int).tolist():
+            cv2.circle(mask, (u, v), 8, 0, -1)
         p = cv2.goodFeaturesToTrack(left, maxCorners=4 * self.s.features, qualityLevel=0.001, minDistance=7,
                                     mask=mask, blockSize=7)
         if p is None:
@@ -189,15 +213,14 @@ class StereoVO:
             if have[c] < per_cell:
                 keep[i] = True
                 have[c] += 1
-        pts = np.ascontiguousarray(p[keep], np.float32)
-        if len(pts):
-            cv2.cornerSubPix(left, pts.reshape(-1, 1, 2), (4, 4), (-1, -1),
-                             (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.01))
-        return pts.reshape(-1, 2)
+        # no sub-pixel corner refinement: LK follows the patch wherever it is centred, and the
+        # stereo match and the landmark come from that same centre (it cost 4 ms a keyframe)
+        return np.ascontiguousarray(p[keep], np.float32)
 
     def _add_keyframe(self, frame: int, T_cw: np.ndarray, left: np.ndarray, right: np.ndarray) -> None:
         rn = match_brightness(right, left)
-        uv_r, ok_r = self._stereo(left, rn, self.track_uv)
+        z = self.points[self.track_ids] @ T_cw[2, :3] + T_cw[2, 3]
+        uv_r, ok_r = self._stereo(left, rn, self.track_uv, z)
         new_uv = self._detect(left, self.track_uv)
         nr, ok_n = self._stereo(left, rn, new_uv)
         new_uv, nr = new_uv[ok_n], nr[ok_n]
@@ -214,7 +237,8 @@ class StereoVO:
         uv_l = self.track_uv.astype(float).copy()
         self.keyframes.append(_Keyframe(frame, T_cw.copy(), self.track_ids.copy(), uv_l,
                                         np.where(ok_r[:, None], uv_r, 0.0), ok_r.copy(), self.twist.copy(),
-                                        self._tau(uv_l)))
+                                        self._tau(uv_l), (ids, new_uv, nr) if len(new_uv) else ()))
+        self._place_new(self.keyframes[-1])  # with the backward difference; again once the next frame is in
 
     def _bundle_adjust(self) -> None:
         kfs = self.keyframes[-self.s.ba_window:]
@@ -260,14 +284,13 @@ class StereoVO:
 
     def _refine(self, T_cw: np.ndarray, obj: np.ndarray, img: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """The rolling-shutter pose: each match seen at its row's time through the frame's motion,
-        which is itself the backward difference to the last pose (twice: pose, then motion).
-        Returns the pose and the matches' reprojection errors (px) under the final motion."""
+        which is itself the backward difference to the last pose, so it is re-derived from the pose
+        at every step of the refinement. Returns the pose and the matches' reprojection errors (px)."""
         tau = self._tau(img)
-        for _ in range(2):
-            if self.history:
-                t_prev, T_prev = self.history[-1]
-                self.twist = _log_twist(T_cw @ _inv(T_prev), max(t - t_prev, 1e-6))
-            T_cw, err = refine_pose(self.K, T_cw, obj, img, motion_at(self.twist, tau))
+        t_prev, T_prev = self.history[-1]
+        dt = max(t - t_prev, 1e-6)
+        T_cw, err = refine_pose(self.K, T_cw, obj, img, lambda T: motion_at(_log_twist(T @ _inv(T_prev), dt), tau))
+        self.twist = _log_twist(T_cw @ _inv(T_prev), dt)
         return T_cw, err
 
     def _step_twist(self) -> None:
@@ -278,6 +301,17 @@ class StereoVO:
             return
         (t0, T0), _, (t2, T2) = self.history[-3:]
         kf.twist = _log_twist(T2 @ _inv(T0), max(t2 - t0, 1e-6))
+        self._place_new(kf)
+
+    def _place_new(self, kf: _Keyframe) -> None:
+        """A keyframe's new stereo points, moved from their rows' times to its pose by its motion."""
+        if self.readout <= 0 or not kf.new:
+            return
+        ids, uv, uv_r = kf.new
+        Rd, td = motion_at(kf.twist, self._tau(uv))
+        Xc = ((self._triangulate(uv, uv_r) - td)[:, None, :] @ Rd)[:, 0, :]  # Rd^T (Y - td)
+        T_wc = _inv(kf.T_cw)
+        self.points[ids] = Xc @ T_wc[:3, :3].T + T_wc[:3, 3]
 
     def process(self, left: np.ndarray, right: np.ndarray, t: float | None = None) -> FrameResult:
         """Track one rectified pair (gray); ``t``: its time in seconds (default frame / fps)."""
@@ -299,12 +333,12 @@ class StereoVO:
         prev = self.prev_left
         if abs(float(left.mean()) / max(float(prev.mean()), 1.0) - 1) > 0.02:  # an exposure step: LK wants constancy
             prev = match_brightness(prev, left)
-        uv, ok = _lk(prev, left, self.track_uv)
+        t_prev = self.history[-1][0]
+        guess = _exp_twist(self.twist, t - t_prev) @ self.last_T_cw  # constant velocity
+        uv, ok = _lk(prev, left, self.track_uv, guess=self._predict(guess), levels=LEVELS_TRACK, win=self.s.lk_window)
         ids, uv = self.track_ids[ok], uv[ok]
         if len(ids) < self.s.min_inliers:
             return FrameResult(False, f"tracking lost: {len(ids)} features tracked", tracked=len(ids))
-        t_prev = self.history[-1][0]
-        guess = _exp_twist(self.twist, t - t_prev) @ self.last_T_cw  # constant velocity
         rvec, _ = cv2.Rodrigues(guess[:3, :3])
         tvec = guess[:3, 3].reshape(3, 1).copy()
         obj, img = self.points[ids].astype(np.float64), uv.astype(np.float64)

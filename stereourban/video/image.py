@@ -11,20 +11,30 @@ LK = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TE
 def match_brightness(src: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """``src`` (uint8) with ``ref``'s mean and contrast. The two lenses never expose alike, and
     Lucas-Kanade reads a brightness gain as motion: match before tracking across the pair."""
-    s = src.astype(np.float32)
-    return np.clip((s - s.mean()) / max(float(s.std()), 1e-3) * float(ref.std()) + float(ref.mean()), 0, 255).astype(np.uint8)
+    (sm,), (ss,) = cv2.meanStdDev(src)
+    (rm,), (rs,) = cv2.meanStdDev(ref)
+    gain = float(rs[0]) / max(float(ss[0]), 1e-3)
+    lut = np.clip((np.arange(256) - float(sm[0])) * gain + float(rm[0]), 0, 255).astype(np.uint8)
+    return cv2.LUT(src, lut)
 
 
 def track_lk(a: np.ndarray, b: np.ndarray, pts: np.ndarray, guess: np.ndarray | None = None,
-             fb_px: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+             fb_px: float = 0.5, levels: int | None = None, win: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Pyramidal LK of ``pts`` (N, 2) from image a to b with a forward-backward check:
-    (positions in b (N, 2), ok (N,))."""
+    (positions in b (N, 2), ok (N,)). ``guess``: predicted positions in b; the backward pass then
+    starts from the reverse prediction, so the check stays as strict as without one. ``levels``:
+    pyramid levels above the image (default ``LK``'s 3); a good guess needs fewer, and each
+    level costs about a sixth of the time; ``win``: the window's side (default 21)."""
+    kw = dict(LK, maxLevel=LK["maxLevel"] if levels is None else levels)
+    if win is not None:
+        kw["winSize"] = (win, win)
     p = pts.reshape(-1, 1, 2).astype(np.float32)
     if guess is not None:
-        nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p, guess.reshape(-1, 1, 2).astype(np.float32).copy(),
-                                              flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **LK)
+        g = guess.reshape(-1, 1, 2).astype(np.float32)
+        nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p, g.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **kw)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, nxt - (g - p), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **kw)
     else:
-        nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p, None, **LK)
-    back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, None, **LK)
+        nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p, None, **kw)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, None, **kw)
     ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - p).reshape(-1, 2), axis=1) < fb_px)
     return nxt.reshape(-1, 2), ok
