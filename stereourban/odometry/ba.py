@@ -197,13 +197,11 @@ def refine_pose(K: np.ndarray, T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, 
         H = J.T @ Jc.reshape(-1, 6) + 1e-9 * np.eye(6)
         d = np.linalg.solve(H, -(J.T @ res.ravel()))
         T2[:3, :3], T2[:3, 3] = Rotation.from_rotvec(d[:3]).as_matrix() @ R[0], t[0] + d[3:]
-        kept = prob.motion
         if callable(motion):  # the cost is then that of (pose, its motion): still one function of the pose
             prob.motion = of(T2)
         err2 = np.linalg.norm(prob.residuals(T2[None, :3, :3], T2[None, :3, 3], Xa), axis=1)
         cost2 = _robust_cost(err2, 1.0, huber_px)
-        if cost2 >= cost:
-            prob.motion = kept
+        if cost2 >= cost:  # err stays the accepted pose's
             break
         R, t, err, cost = T2[None, :3, :3].copy(), T2[None, :3, 3].copy(), err2, cost2
         if np.abs(d).max() < tol:
@@ -222,9 +220,9 @@ def bundle_adjust(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points: 
     Observations: frame index, point index, left pixel, right pixel (valid where has_right);
     ``motion``: each observation's rolling-shutter motion (``motion_at``), or None (a global
     shutter). Points seen from two keyframes or more are adjusted; those seen from one (a stereo
-    pair) keep their place in their camera as it moves; the others are returned as they came. A round ends when an
-    iteration lowers the cost by less than ``tol`` of it (1e-3: the poses are then within 0.05 mm
-    of the converged ones). Returns the poses, the points and each observation's final left
+    pair) keep their place in their camera as it moves; the others are returned as they came.
+    A round ends when an iteration lowers the cost by less than ``tol`` of it (1e-3: the poses
+    are then within 0.05 mm of the converged ones). Returns the poses, the points and each observation's final left
     reprojection error (px).
     """
     with _BLAS.limit(limits=1, user_api="blas"):
@@ -281,8 +279,8 @@ def _bundle_adjust(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left,
                 break  # nothing left the problem: another round would solve the same one
             active = active & ~bad[prob.p]
         X_all[used] = X
-        # the one-keyframe points keep their place in their camera (a new stereo point is moved
-        # to its row's time by the VO once its keyframe's motion is known: StereoVO._step_twist)
+        # the one-keyframe points keep their place in their camera (the VO moves a new stereo point
+        # from its row's time to its keyframe's pose itself: StereoVO._place_new)
         sel = np.flatnonzero(single[obs_point])
         pts, f = obs_point[sel], obs_frame[sel]
         Xc = (poses_cw[f, :3, :3] @ X_all[pts][:, :, None])[:, :, 0] + poses_cw[f, :3, 3]
