@@ -34,6 +34,9 @@ alternatives and the decode floor in the same run, as JSON (benchmarks/report.js
 - nuisances: the VO's ATE, scale error and speed on three walks rendered clean and with a
   rolling shutter, motion blur, exposure / white-balance steps, a streaming re-encode and all
   of them, the rolling-shutter model off and on (renders made once into data/bench/nuisance).
+- selfcal: the rig's self-calibration through the whole pipeline: six 960-px walks, each with its
+  own lens misalignment, clean, with a camera's nuisances and streamed; scale error, ATE, the yaw
+  against the truth and the stated uncertainty's coverage, off and on (data/bench/selfcal).
 """
 
 from __future__ import annotations
@@ -97,7 +100,7 @@ def bench_decode_and_probe(video: Path) -> dict:
 
 
 SECTIONS = ("rectify", "real_sources", "odometry", "shards", "scale_out", "policy", "synth", "report", "training",
-            "nuisances")
+            "nuisances", "selfcal")
 
 
 def main() -> None:
@@ -184,6 +187,10 @@ def main() -> None:
         from benchmarks import nuisances as nb
 
         report["nuisances"] = nb.bench()
+    if want("selfcal"):  # issue 27: the rig's self-calibration through the whole pipeline
+        from benchmarks import selfcal as sb
+
+        report["selfcal"] = sb.bench()
     if want("training"):
         from benchmarks import training as tb
 
@@ -196,6 +203,11 @@ def main() -> None:
         print(line)
         lines.append(line)
 
+    if report.get("selfcal"):
+        from benchmarks.selfcal import lines as selfcal_lines
+
+        for line in selfcal_lines(report["selfcal"]):
+            say(line)
     if report.get("nuisances"):
         from benchmarks.nuisances import lines as nuisance_lines
 

@@ -6,6 +6,8 @@ figures matter (``Stage.summary``): nothing here knows a stage by name.
 
 from __future__ import annotations
 
+import json
+
 from typing import Any
 
 from .ledger import FAILED, FILTERED, PENDING, Ledger
@@ -39,6 +41,10 @@ def workspace_report(ws: Workspace, stages: list) -> dict[str, Any]:
     counts: dict[str, dict[str, int]] = {}
     for v in videos.values():
         v["clips"] = list(v["clips"].values())
+        for c in v["clips"]:  # the rig as the odometry refined it, and how sure its scale is
+            rp = ws.rig_path(c["clip_id"])
+            if rp.is_file():
+                c["rig"] = json.loads(rp.read_text())
         video_stopped = False
         for stage in stages:
             name, kind = stage.name, stage.kind

@@ -107,9 +107,13 @@ def restore_odometry(task: Task, ctx: StageContext) -> Outcome:
         w.writeheader()
         w.writerows(rec["quality"])
     atomic_write_text(ws.quality_path(task.item), buf.getvalue())
+    outputs = [*paths, ws.quality_path(task.item)]
+    if rec.get("rig"):  # the released rig: the shard stage's depth maps use its disparity offset
+        atomic_write_json(ws.rig_path(task.item), rec["rig"])
+        outputs.append(ws.rig_path(task.item))
     return Outcome(figures={"from_release": True, "segments": len(paths),
                             "frames": sum(len(r) for r in rec["trajectories"].values())},
-                   outputs=[*paths, ws.quality_path(task.item)])
+                   outputs=outputs)
 
 
 RESTORE_FILTER = Stage("filter", "clip", restore_filter, upstream="rectify", help="The released filter decision.")
@@ -145,6 +149,7 @@ def lay_out(rel, ws: Workspace) -> list[Source]:
             rec = {"clip_id": c["clip_id"], "video_id": c["video_id"], "start_s": c["start_s"], "end_s": c["end_s"],
                    "frame_index": [r["frame_index"] for r in fr], "calib": json.loads(c["calib_json"]),
                    "filter": json.loads(c["filter_json"]), "trajectories": poses.get(c["clip_id"], {}),
+                   "rig": json.loads(c["rig_json"]) if c.get("rig_json") else None,
                    "quality": quality.get(c["clip_id"], [])}
             p = tmp / "clips" / c["video_id"] / f"{c['clip_id']}.json"
             p.parent.mkdir(parents=True, exist_ok=True)

@@ -334,13 +334,17 @@ def build_clip(ws: Workspace, clip: dict[str, Any], out: Path) -> dict[str, Any]
         media.append(f"<div class=card><h2>Epipolar lines</h2><img src='{_e(os.path.relpath(cdir / 'preview.png', d))}'"
                      " alt='rectified pair with horizontal lines'></div>")
     files = [p for p in [cdir / "calib.json", cdir / "frames.json", ws.filter_result(cid), *ws.trajectories(cid),
-                         ws.quality_path(cid), ws.part_path(cid)] if p.is_file()]
+                         ws.quality_path(cid), ws.rig_path(cid), ws.part_path(cid)] if p.is_file()]
+    rig = clip.get("rig") or {}
+    rig_line = (f"<p>rig from the walk: {_e(rig.get('status'))} ({_e(rig.get('why'))}); yaw {_e(rig.get('yaw_deg'))} "
+                f"+- {_e(rig.get('yaw_sigma_deg'))} deg after rectify's fit; scale known to "
+                f"{_e(rig.get('scale_sigma_pct'))} % (one sigma)</p>") if rig else ""
     stages = "".join(f"<tr><td>{_e(n)}</td><td class={_e(s['status'])}>{_e(s['status'])}</td>"
                      f"<td>{_e(s.get('reason', ''))}</td></tr>" for n, s in clip["stages"].items())
     body = (f"<p><a href='../../index.html'>all videos</a></p><h1>{_e(cid)}</h1>"
             f"<table><tr><th>stage</th><th>status</th><th>reason</th></tr>{stages}</table>"
             f"<p>lens rotation (x, y, z): {_e((calib.get('misalignment') or {}).get('euler_xyz_deg'))} deg; "
-            f"residual |dy| p90 {_e((calib.get('residual_dy_px') or {}).get('p90'))} px</p>"
+            f"residual |dy| p90 {_e((calib.get('residual_dy_px') or {}).get('p90'))} px</p>{rig_line}"
             f"<div class='grid figs'>{''.join(media)}</div><h2>Files</h2><ul>"
             + "".join(f"<li>{_link(d / 'index.html', p, ws.relative(p))}</li>" for p in files) + "</ul>")
     _write(d / "index.html", _page(cid, body, 2))
@@ -350,7 +354,7 @@ def build_clip(ws: Workspace, clip: dict[str, Any], out: Path) -> dict[str, Any]
 def _clip_inputs(ws: Workspace, clip: dict[str, Any]) -> str:
     cid = clip["clip_id"]
     cdir = ws.clip_dir(cid)
-    files = sorted(cdir.glob("*")) + ws.trajectories(cid) + [ws.quality_path(cid), ws.part_path(cid)]
+    files = sorted(cdir.glob("*")) + ws.trajectories(cid) + [ws.quality_path(cid), ws.rig_path(cid), ws.part_path(cid)]
     return _key(_stamp(files), clip["stages"])
 
 

@@ -224,6 +224,10 @@ class Workspace:
     def quality_path(self, clip_id: str) -> Path:
         return self.odometry_dir() / f"{clip_id}.quality.csv"
 
+    def rig_path(self, clip_id: str) -> Path:
+        """The rig as the odometry refined it from the clip (odometry/rig.py)."""
+        return self.odometry_dir() / f"{clip_id}.rig.json"
+
     def odometry_eval_path(self) -> Path:
         return self.odometry_dir() / "eval.json"
 

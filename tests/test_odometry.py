@@ -387,3 +387,24 @@ def test_the_stage_estimates_a_global_shutter_as_none_and_reports_it(walk, tmp_p
     assert figs["rolling_shutter"]["evidence"].startswith("none")
     assert figs["rolling_shutter_ms"] == figs["rolling_shutter"]["rolling_shutter_ms"]
     assert set(figs["rolling_shutter"]["reproj_px_by_candidate_ms"]) == {"0", "10", "20", "30", "40", "50"}
+
+
+def test_each_clip_says_how_sure_its_scale_is(walk):
+    """The rig's self-calibration (odometry/rig.py) on the stage's own walk: rig.json with the
+    contract's fields, the same figures in the ledger and in inspect --json."""
+    import json
+
+    from stereourban.inspect import workspace_report
+    from stereourban.pipeline import GRAPH
+
+    _, ctx, led = walk
+    rig = json.loads(ctx.workspace.rig_path("walk-c000").read_text())
+    assert rig["status"] in ("refined", "kept") and rig["why"]
+    assert {"yaw_deg", "pitch_deg", "roll_deg", "yaw_sigma_deg", "scale_sigma_pct"} <= set(rig)
+    assert rig["status"] == "refined", rig  # a 7 m walk down a street tells the yaw
+    assert 0 < rig["yaw_sigma_deg"] < 0.005 and 0 < rig["scale_sigma_pct"] < 1.0, rig
+    assert abs(rig["yaw_deg"]) < 0.02  # the residual after rectify's fit: thousandths of a degree
+    fig = led["walk-c000"].figures
+    assert fig["rig"] == rig["status"] and fig["scale_sigma_pct"] == rig["scale_sigma_pct"]
+    clips = [c for v in workspace_report(ctx.workspace, GRAPH.stages)["videos"] for c in v["clips"]]
+    assert next(c for c in clips if c["clip_id"] == "walk-c000")["rig"] == rig

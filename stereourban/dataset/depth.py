@@ -51,10 +51,14 @@ def disparity(left: np.ndarray, right: np.ndarray, s: DepthSettings | None = Non
 
 
 def stereo_depth(left: np.ndarray, right: np.ndarray, fx: float, baseline_m: float,
-                 s: DepthSettings | None = None) -> np.ndarray:
-    """Float32 depth (m) of the left view at its full size; 0 where invalid."""
+                 s: DepthSettings | None = None, disparity_offset: np.ndarray | None = None) -> np.ndarray:
+    """Float32 depth (m) of the left view at its full size; 0 where invalid. ``disparity_offset``
+    (px, the view's shape): added to each matched disparity, the right lens's residual rotation
+    as the odometry's self-calibration found it (``odometry.rig.disparity_offset``)."""
     s = s or DepthSettings()
     d = disparity(left, right, s)
+    if disparity_offset is not None:
+        d = np.where(d > 0, d + disparity_offset, d)
     depth = np.zeros_like(d)
     ok = d >= max(s.depth_min_disparity_px, 1e-3)
     depth[ok] = fx * baseline_m / d[ok]

@@ -53,8 +53,11 @@ class Timer:
 
 
 def build_rows(clip: RectifiedClip, clip_id: str, video_id: str, segments: list[tuple[np.ndarray, np.ndarray]],
-               cfg, decision: FilterDecision | None = None, timer: Timer | None = None) -> list[dict]:
+               cfg, decision: FilterDecision | None = None, timer: Timer | None = None,
+               rig: dict | None = None) -> list[dict]:
     """The rows of one clip from its trajectory ``segments`` [(timestamps, poses)], in time order.
+    ``rig``: the odometry's refined rig (``<clip_id>.rig.json``): when refined, the depth maps'
+    disparities are corrected by the right lens's rotation, as the trajectory was.
     ``cfg``: the shard stage's settings (``stages.shard.ShardConfig``: it is the arrival rule and
     the depth settings too); ``decision``: the filter's, for the scorer's crossing answers."""
     timer = timer or Timer()
@@ -66,6 +69,12 @@ def build_rows(clip: RectifiedClip, clip_id: str, video_id: str, segments: list[
     W, H = cal["width"], cal["height"]
     ftimes = np.asarray(fr["timestamp_s"], float)
     findex = fr["frame_index"]
+    offset = None
+    if rig and rig.get("status") == "refined":
+        from ..odometry.rig import disparity_offset
+
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+        offset = disparity_offset(K, np.radians([rig["pitch_deg"], rig["yaw_deg"], rig["roll_deg"]]), W, H)
 
     def clip_pos(t: float) -> int:
         i = int(np.argmin(np.abs(ftimes - t)))
@@ -116,7 +125,8 @@ def build_rows(clip: RectifiedClip, clip_id: str, video_id: str, segments: list[
             timer.add("jpeg", t1)
             if cfg.depth:
                 t1 = time.perf_counter()
-                d = depthmod.stereo_depth(gray, cv2.cvtColor(right, cv2.COLOR_RGB2GRAY), fx, cal["baseline_m"], cfg)
+                d = depthmod.stereo_depth(gray, cv2.cvtColor(right, cv2.COLOR_RGB2GRAY), fx, cal["baseline_m"], cfg,
+                                          disparity_offset=offset)
                 depth_at[pos] = depthmod.encode_png_mm(depthmod.reduce(d, dw))
                 timer.add("depth", t1)
         while todo and todo[0][3] == pos:

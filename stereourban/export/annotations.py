@@ -88,6 +88,8 @@ def _clip_row(ws: Workspace, clip_id: str, video_id: str, odo: dict[str, Any]) -
     decision = read_json(fj) if fj.is_file() else {"spans": [], "windows": []}
     R = np.asarray(cal["R_right_in_left"], float)
     mesh = (cal.get("projection") or {}).get("mesh") or {}
+    rp = ws.rig_path(clip_id)
+    rig = read_json(rp) if rp.is_file() else {}
     return {
         "clip_id": clip_id, "video_id": video_id, "start_s": float(cal["clip"]["start_s"]),
         "end_s": float(cal["clip"]["end_s"]), "frames": len(read_json(ws.clip_dir(clip_id) / "frames.json")["frame_index"]),
@@ -98,6 +100,11 @@ def _clip_row(ws: Workspace, clip_id: str, video_id: str, odo: dict[str, Any]) -
         "rate_hz": float(cal["rate_hz"]), "kept_spans": [[float(a), float(b)] for a, b in decision.get("spans", [])],
         "calib_json": json.dumps(cal, sort_keys=True), "filter_json": json.dumps(decision, sort_keys=True),
         "odometry_json": json.dumps(odo, sort_keys=True),
+        # the rig's self-calibration (odometry/rig.py): how sure the clip's metric scale is
+        "rig_status": str(rig.get("status", "")), "rig_yaw_deg": float(rig.get("yaw_deg") or 0.0),
+        "yaw_sigma_deg": float("nan") if rig.get("yaw_sigma_deg") is None else float(rig["yaw_sigma_deg"]),
+        "scale_sigma_pct": float("nan") if rig.get("scale_sigma_pct") is None else float(rig["scale_sigma_pct"]),
+        "rig_json": json.dumps(rig, sort_keys=True),
     }
 
 

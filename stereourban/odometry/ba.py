@@ -26,10 +26,10 @@ from threadpoolctl import ThreadpoolController
 # The camera system's one GEMM is (6F x 3P) @ (3P x 6F): big enough that OpenBLAS wakes its
 # threads, small enough that they only spin against the decoder, OpenCV and the other stage
 # workers (measured: 2-3x slower than one thread on 2 busy cores).
-_BLAS = ThreadpoolController()
+BLAS = ThreadpoolController()
 
 
-class _Problem:
+class Problem:
     """Observations stacked as rows: the left views, then the right views (x shifted by B).
     ``rows[k]``: the rows of frame k (per-frame products are small GEMMs); ``sum_by_*``: 0/1
     sparse matrices that add per-observation blocks up per point and per (point, frame) pair."""
@@ -48,6 +48,9 @@ class _Problem:
         self.uv = np.concatenate([uv_left, uv_right[r]]).astype(float)
         self.shift = np.concatenate([np.zeros(len(obs_frame)), np.full(len(r), float(baseline))])
         self.fx, self.fy, self.cx, self.cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        # the right lens's residual rotation after rectify's fit (the rig's self-calibration,
+        # odometry/rig.py): a right observation is of R_right (X_cam - B e_x); None: none
+        self.right_rot: np.ndarray | None = None
         order = np.argsort(self.f, kind="stable")
         cuts = np.searchsorted(self.f[order], np.arange(int(self.f.max(initial=-1)) + 2))
         self.rows = [order[a:b] for a, b in zip(cuts[:-1], cuts[1:])]
@@ -72,24 +75,34 @@ class _Problem:
             Xc = M[:, :, 0] * Xc[:, :1] + M[:, :, 1] * Xc[:, 1:2] + M[:, :, 2] * Xc[:, 2:] + self.motion[1]
         return RX, Xc
 
-    def _residuals(self, Xc) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        x = Xc[:, 0] - self.shift
-        z = np.maximum(Xc[:, 2], 1e-6)
-        return np.stack([self.fx * x / z + self.cx, self.fy * Xc[:, 1] / z + self.cy], 1) - self.uv, x, z
+    def _residuals(self, Xc) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Pixel residuals (n, 2) and the projected points' coordinates x, y, z in their view."""
+        x, y = Xc[:, 0] - self.shift, Xc[:, 1]
+        if self.right_rot is not None:
+            r = slice(self.n_left, None)
+            Y = np.stack([x[r], y[r], Xc[r, 2]], 1) @ self.right_rot.T
+            x, y, z = x.copy(), y.copy(), Xc[:, 2].copy()
+            x[r], y[r], z[r] = Y[:, 0], Y[:, 1], Y[:, 2]
+            z = np.maximum(z, 1e-6)
+        else:
+            z = np.maximum(Xc[:, 2], 1e-6)
+        return np.stack([self.fx * x / z + self.cx, self.fy * y / z + self.cy], 1) - self.uv, x, y, z
 
     def residuals(self, R, t, X) -> np.ndarray:
         return self._residuals(self.camera_points(R, t, X)[1])[0]
 
-    def linearise(self, R, t, X, points: bool = True):
+    def linearise(self, R, t, X, points: bool = True, projected: bool = False):
         """Residuals (n, 2) and their Jacobians by the pose update (n, 2, 6) and (``points``) by
-        the point (n, 2, 3)."""
+        the point (n, 2, 3); with ``projected`` also d pixel / d projected point (n, 2, 3) and
+        the projected points (n, 3). A right lens's small rotation is left out of the Jacobians
+        (1e-4 rad: it changes the steps by that share, not where they converge)."""
         RX, Xc = self.camera_points(R, t, X)
-        res, x, z = self._residuals(Xc)
+        res, x, y, z = self._residuals(Xc)
         n = len(z)
         # d pixel / d camera point: rows (a, 0, c) and (0, b, d); through a rolling shutter's M,
         # (a M0 + c M2) and (b M1 + d M2) with Mi M's rows
         a, b = self.fx / z, self.fy / z
-        c, d = -a * x / z, -b * Xc[:, 1] / z
+        c, d = -a * x / z, -b * y / z
         J = np.zeros((n, 2, 3))
         if self.motion is None:
             J[:, 0, 0], J[:, 0, 2], J[:, 1, 1], J[:, 1, 2] = a, c, b, d
@@ -104,15 +117,19 @@ class _Problem:
         Jc[:, :, 1] = v[..., 2] * J[..., 0] - v[..., 0] * J[..., 2]
         Jc[:, :, 2] = v[..., 0] * J[..., 1] - v[..., 1] * J[..., 0]
         Jc[:, :, 3:] = J
-        if not points:
-            return res, Jc, None
-        Jp = np.empty_like(J)
-        for k, rows in enumerate(self.rows):
-            Jp[rows] = (J[rows].reshape(-1, 3) @ R[k]).reshape(-1, 2, 3)
-        return res, Jc, Jp
+        Jp = None
+        if points:
+            Jp = np.empty_like(J)
+            for k, rows in enumerate(self.rows):
+                Jp[rows] = (J[rows].reshape(-1, 3) @ R[k]).reshape(-1, 2, 3)
+        if not projected:
+            return res, Jc, Jp
+        Jproj = np.zeros((n, 2, 3))
+        Jproj[:, 0, 0], Jproj[:, 0, 2], Jproj[:, 1, 1], Jproj[:, 1, 2] = a, c, b, d
+        return res, Jc, Jp, Jproj, np.stack([x, y, z], 1)
 
 
-def _inv3(H: np.ndarray) -> np.ndarray:
+def inv3(H: np.ndarray) -> np.ndarray:
     """Inverses of (P, 3, 3) symmetric matrices by cofactors (a few times faster than LAPACK per block)."""
     a, b, c, d, e, f = H[:, 0, 0], H[:, 0, 1], H[:, 0, 2], H[:, 1, 1], H[:, 1, 2], H[:, 2, 2]
     A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
@@ -122,16 +139,16 @@ def _inv3(H: np.ndarray) -> np.ndarray:
     return out / det[:, None, None]
 
 
-def _huber(err: np.ndarray, k: float) -> np.ndarray:
+def huber(err: np.ndarray, k: float) -> np.ndarray:
     return np.where(err <= k, 1.0, k / np.maximum(err, 1e-12))
 
 
-def _robust_cost(err: np.ndarray, w_active: np.ndarray | float, k: float) -> float:
+def robust_cost(err: np.ndarray, w_active: np.ndarray | float, k: float) -> float:
     rho = np.where(err <= k, 0.5 * err**2, k * (err - 0.5 * k))
     return float(np.sum(rho * w_active))
 
 
-def _solve_step(prob: _Problem, res, Jc, Jp, w, F, P, lam):
+def _solve_step(prob: Problem, res, Jc, Jp, w, F, P, lam):
     """One damped Gauss-Newton step: eliminate the points, solve the camera system, back-substitute."""
     n = len(w)
     Jw = Jc * w[:, None, None]
@@ -149,7 +166,7 @@ def _solve_step(prob: _Problem, res, Jc, Jp, w, F, P, lam):
     for H, m in ((Hcc, 6), (Hpp, 3)):
         i = np.arange(m)
         H[:, i, i] = H[:, i, i] * (1 + lam) + 1e-9
-    Hpp_inv = _inv3(Hpp)
+    Hpp_inv = inv3(Hpp)
     Y = (Hcp @ Hpp_inv).transpose(1, 0, 2).reshape(6 * F, 3 * P)  # Hcp Hpp^-1
     S = -(Y @ Hcp.transpose(1, 0, 2).reshape(6 * F, 3 * P).T)
     for k in range(F):
@@ -185,14 +202,14 @@ def refine_pose(K: np.ndarray, T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, 
     converges linearly, by about 3x a step). Returns the pose and the final reprojection errors (px)."""
     n = len(X)
     of = motion if callable(motion) else (lambda T: motion)
-    prob = _Problem(K, 0.0, np.zeros(n, int), np.arange(n), uv, uv, np.zeros(n, bool), motion=of(T_cw))
+    prob = Problem(K, 0.0, np.zeros(n, int), np.arange(n), uv, uv, np.zeros(n, bool), motion=of(T_cw))
     R, t, Xa = T_cw[None, :3, :3].copy(), T_cw[None, :3, 3].copy(), np.asarray(X, float)
     err = np.linalg.norm(prob.residuals(R, t, Xa), axis=1)
-    cost = _robust_cost(err, 1.0, huber_px)
+    cost = robust_cost(err, 1.0, huber_px)
     T2 = np.eye(4)
     for _ in range(iterations):
         res, Jc, _ = prob.linearise(R, t, Xa, points=False)
-        w = _huber(np.linalg.norm(res, axis=1), huber_px)
+        w = huber(np.linalg.norm(res, axis=1), huber_px)
         J = Jc.reshape(-1, 6) * np.repeat(w, 2)[:, None]
         H = J.T @ Jc.reshape(-1, 6) + 1e-9 * np.eye(6)
         d = np.linalg.solve(H, -(J.T @ res.ravel()))
@@ -200,7 +217,7 @@ def refine_pose(K: np.ndarray, T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, 
         if callable(motion):  # the cost is then that of (pose, its motion): still one function of the pose
             prob.motion = of(T2)
         err2 = np.linalg.norm(prob.residuals(T2[None, :3, :3], T2[None, :3, 3], Xa), axis=1)
-        cost2 = _robust_cost(err2, 1.0, huber_px)
+        cost2 = robust_cost(err2, 1.0, huber_px)
         if cost2 >= cost:  # err stays the accepted pose's
             break
         R, t, err, cost = T2[None, :3, :3].copy(), T2[None, :3, 3].copy(), err2, cost2
@@ -225,7 +242,7 @@ def bundle_adjust(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points: 
     are then within 0.05 mm of the converged ones). Returns the poses, the points and each observation's final left
     reprojection error (px).
     """
-    with _BLAS.limit(limits=1, user_api="blas"):
+    with BLAS.limit(limits=1, user_api="blas"):
         return _bundle_adjust(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left, uv_right, has_right,
                               reject_px, rounds, iterations, huber_px, tol, motion)
 
@@ -248,7 +265,7 @@ def _bundle_adjust(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left,
     P = len(used)
     R, t = poses_cw[:, :3, :3].copy(), poses_cw[:, :3, 3].copy()
     if P and F >= 2:
-        prob = _Problem(K, baseline, obs_frame[take], new_id[obs_point[take]], uv_left[take], uv_right[take],
+        prob = Problem(K, baseline, obs_frame[take], new_id[obs_point[take]], uv_left[take], uv_right[take],
                         has_right[take], F, P, None if motion is None else (motion[0][take], motion[1][take]))
         X = X_all[used]
         active = np.ones(len(prob.f), bool)
@@ -257,14 +274,14 @@ def _bundle_adjust(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left,
                 break
             lam = 1e-4
             err = np.linalg.norm(prob.residuals(R, t, X), axis=1)
-            cost = _robust_cost(err, active, huber_px)
+            cost = robust_cost(err, active, huber_px)
             for _ in range(iterations):
                 res, Jc, Jp = prob.linearise(R, t, X)
-                w = _huber(np.linalg.norm(res, axis=1), huber_px) * active
+                w = huber(np.linalg.norm(res, axis=1), huber_px) * active
                 dc, dp = _solve_step(prob, res, Jc, Jp, w, F, P, lam)
                 R2, t2, X2 = _apply(R, t, X, dc, dp)
                 err2 = np.linalg.norm(prob.residuals(R2, t2, X2), axis=1)
-                cost2 = _robust_cost(err2, active, huber_px)
+                cost2 = robust_cost(err2, active, huber_px)
                 if np.isfinite(cost2) and cost2 < cost:
                     converged = cost - cost2 < tol * cost
                     R, t, X, cost, err = R2, t2, X2, cost2, err2
@@ -287,7 +304,7 @@ def _bundle_adjust(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left,
         X_all[pts] = ((Xc - t[f])[:, None, :] @ R[f])[:, 0, :]
     out = np.tile(np.eye(4), (F, 1, 1))
     out[:, :3, :3], out[:, :3, 3] = R, t
-    everything = _Problem(K, baseline, obs_frame, obs_point, uv_left, uv_right, np.zeros(len(obs_frame), bool),
+    everything = Problem(K, baseline, obs_frame, obs_point, uv_left, uv_right, np.zeros(len(obs_frame), bool),
                           motion=motion)
     left_err = np.linalg.norm(everything.residuals(R, t, X_all), axis=1)
     return out, X_all, left_err

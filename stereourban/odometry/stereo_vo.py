@@ -23,6 +23,7 @@ from ..config import setting
 from ..geometry.poses import invert_pose as _inv
 from ..video.image import match_brightness, track_lk as _lk
 from .ba import bundle_adjust, motion_at, refine_pose
+from .rig import RigFit, self_calibrate
 
 # LK pyramid levels above the image where the start is predicted: tracking from the constant-
 # velocity pose (a turn's surprise is tens of pixels), stereo from the map's depth (a pixel or
@@ -240,25 +241,26 @@ class StereoVO:
                                         self._tau(uv_l), (ids, new_uv, nr) if len(new_uv) else ()))
         self._place_new(self.keyframes[-1])  # with the backward difference; again once the next frame is in
 
-    def _bundle_adjust(self) -> None:
-        kfs = self.keyframes[-self.s.ba_window:]
-        if len(kfs) < 2:
-            return
+    def _observations(self, kfs: list[_Keyframe]):
+        """The keyframes' observations as the adjustments take them: the points' ids, and per
+        observation its keyframe, point (index into the ids), pixels and rolling-shutter motion."""
         ids = np.unique(np.concatenate([k.ids for k in kfs]))
-        of, op, ul, ur, hr = [], [], [], [], []
-        for f, k in enumerate(kfs):
-            of.append(np.full(len(k.ids), f))
-            op.append(np.searchsorted(ids, k.ids))
-            ul.append(k.uv_l)
-            ur.append(k.uv_r)
-            hr.append(k.has_r)
-        of, op = np.concatenate(of), np.concatenate(op)
+        of = np.concatenate([np.full(len(k.ids), f) for f, k in enumerate(kfs)])
+        op = np.concatenate([np.searchsorted(ids, k.ids) for k in kfs])
         motion = None
         if self.readout > 0:
             motion = motion_at(np.concatenate([np.broadcast_to(k.twist, (len(k.ids), 6)) for k in kfs]),
                                np.concatenate([k.tau for k in kfs]))
+        return (ids, of, op, np.concatenate([k.uv_l for k in kfs]), np.concatenate([k.uv_r for k in kfs]),
+                np.concatenate([k.has_r for k in kfs]), motion)
+
+    def _bundle_adjust(self) -> None:
+        kfs = self.keyframes[-self.s.ba_window:]
+        if len(kfs) < 2:
+            return
+        ids, of, op, ul, ur, hr, motion = self._observations(kfs)
         poses, X, err = bundle_adjust(self.K, self.B, np.stack([k.T_cw for k in kfs]), self.points[ids], of, op,
-                                      np.concatenate(ul), np.concatenate(ur), np.concatenate(hr), motion=motion)
+                                      ul, ur, hr, motion=motion)
         for k, T in zip(kfs, poses):
             k.T_cw = T
         self.points[ids] = X
@@ -379,6 +381,22 @@ class StereoVO:
         self.kf_of_frame.append(len(self.keyframes) - 1)
         self.rel.append(T_cw @ _inv(self.keyframes[-1].T_cw) if not is_kf else np.eye(4))
         return FrameResult(True, tracked=len(ids), inliers=n_in, reproj_px=reproj, keyframe=is_kf)
+
+    def self_calibrate(self, **settings) -> RigFit:
+        """The rig's self-calibration over every keyframe of the segment so far (odometry/rig.py);
+        when refined, the keyframes and points take the refined values and the frames between
+        keyframes keep their place relative to theirs, their motion scaled as the centres were."""
+        ids, of, op, ul, ur, hr, motion = self._observations(self.keyframes)
+        fit = self_calibrate(self.K, self.B, np.stack([k.T_cw for k in self.keyframes]), self.points[ids], of, op,
+                             ul, ur, hr, motion=motion, **settings)
+        if fit.status == "refined":
+            for k, T in zip(self.keyframes, fit.poses_cw):
+                k.T_cw = T
+            self.points[ids] = fit.points
+            s = 1.0 + fit.scale_change_pct / 100.0
+            for rel in self.rel:
+                rel[:3, 3] *= s
+        return fit
 
     def poses_wc(self) -> np.ndarray:
         """Camera-to-world pose of every processed frame (after the adjustments so far)."""

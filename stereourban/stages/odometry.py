@@ -25,6 +25,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import json
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -59,7 +60,27 @@ class OdometryConfig(VOSettings):
     # 0-50 ms candidates) and use it instead of rolling_shutter_ms; the figures report it
     estimate_rolling_shutter: bool = False
     estimate_frames: int = setting(60, at_least=10)  # frames the estimate tracks (6 s at the 10 Hz default)
+    # the rig's self-calibration (odometry/rig.py): each tracked segment's bundle adjustment with
+    # the right lens's residual rotation as an unknown; its labels come from the refined rig
+    self_calibrate: bool = True
+    rig_prior_deg: float = setting(0.01, above=0)  # prior standard deviation of each angle around the rectify fit
+    # the yaw counts as told by the walk when its posterior standard deviation is below this share of the prior's
+    rig_refined_ratio: float = setting(0.5, above=0, at_most=1)
+    # the residuals' noise model understates correlated errors (tracking, compression): the stated
+    # standard deviations are the covariance's times this (measured on make bench ONLY=selfcal)
+    rig_sigma_inflation: float = setting(1.0, at_least=1)
+    rig_max_points: int = setting(8000, at_least=100)  # points in the adjustment, the longest tracks first
+    # points created with a smaller disparity stay out (the VO's own cut biases disparities near it)
+    rig_min_disparity_px: float = setting(3.0, above=0)
+    rig_min_path_m: float = setting(2.0, at_least=0)  # a segment that walked less keeps the rectify fit
     colmap: ColmapSettings = field(default_factory=ColmapSettings)
+
+
+def rig_settings(cfg: OdometryConfig) -> dict:
+    """``StereoVO.self_calibrate``'s arguments from the stage's settings."""
+    return dict(prior_deg=cfg.rig_prior_deg, refined_ratio=cfg.rig_refined_ratio,
+                sigma_inflation=cfg.rig_sigma_inflation, max_points=cfg.rig_max_points,
+                min_disparity_px=cfg.rig_min_disparity_px, min_path_m=cfg.rig_min_path_m)
 
 
 def _in_span(spans: list[list[float]]):
@@ -88,7 +109,9 @@ def readout_of(clip: RectifiedClip, spans: list[list[float]], cfg: OdometryConfi
 
 
 def track_clip(clip: RectifiedClip, spans: list[list[float]], cfg: OdometryConfig) -> tuple[list[dict], list[dict]]:
-    """Segments (timestamps, poses, end reason) and per-frame quality rows for the kept spans."""
+    """Segments (timestamps, poses, end reason; ``rig``: the self-calibration's record) and
+    per-frame quality rows for the kept spans. Each segment long enough to keep is
+    self-calibrated (``self_calibrate``) once it has ended, before its poses are taken."""
     cal = clip.calib
     K, row_time = _camera(cal)
     segments: list[dict] = []
@@ -98,7 +121,12 @@ def track_clip(clip: RectifiedClip, spans: list[list[float]], cfg: OdometryConfi
     def close(reason: str) -> None:
         nonlocal vo, times
         if vo is not None and times:
-            segments.append({"t": np.array(times), "poses": vo.poses_wc()[: len(times)], "end": reason})
+            seg = {"t": np.array(times), "end": reason}
+            if cfg.self_calibrate and _long_enough(seg, cfg):
+                fit = vo.self_calibrate(**rig_settings(cfg))
+                seg["rig"], seg["rig_fit"] = fit.record(), fit
+            seg["poses"] = vo.poses_wc()[: len(times)]
+            segments.append(seg)
         vo, times = None, []
 
     span_of = _in_span(spans)
@@ -144,6 +172,30 @@ def track_clip(clip: RectifiedClip, spans: list[list[float]], cfg: OdometryConfi
 
 def _long_enough(segment: dict, cfg) -> bool:
     return segment["t"][-1] - segment["t"][0] >= cfg.min_segment_s - 1e-6
+
+
+def rig_record(segments: list[dict], cfg: OdometryConfig) -> dict:
+    """The clip's rig (``W/odometry/<clip_id>.rig.json``): the inverse-variance mean of its kept
+    segments' refined rotations (each segment's labels come from its own), the largest of their
+    scale uncertainties, and each segment's record."""
+    from ..odometry.rig import combine
+
+    fits = [s["rig_fit"] for s in segments if "rig_fit" in s]
+    if not fits:
+        why = "self-calibration off (odometry.self_calibrate)" if not cfg.self_calibrate else "no segment to calibrate"
+        return {"status": "kept", "why": why, "yaw_deg": 0.0, "pitch_deg": 0.0, "roll_deg": 0.0,
+                "yaw_sigma_deg": None, "scale_sigma_pct": None, "segments": []}
+    mean, cov = combine(fits)
+    sd = np.degrees(np.sqrt(np.maximum(np.diag(cov), 0)))
+    refined = [f for f in fits if f.status == "refined"]
+    deg = np.degrees(mean)
+    return {"status": "refined" if refined else "kept",
+            "why": "; ".join(f.why for f in fits),
+            "pitch_deg": round(float(deg[0]), 6), "yaw_deg": round(float(deg[1]), 6), "roll_deg": round(float(deg[2]), 6),
+            "pitch_sigma_deg": round(float(sd[0]), 6), "yaw_sigma_deg": round(float(sd[1]), 6),
+            "roll_sigma_deg": round(float(sd[2]), 6),
+            "scale_sigma_pct": round(max(float(f.scale_sigma_pct) for f in fits), 4),
+            "seconds": round(sum(f.seconds for f in fits), 3), "segments": [f.record() for f in fits]}
 
 
 def _describe(segments: list[dict]) -> list[str]:
@@ -196,11 +248,17 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     w.writeheader()
     w.writerows(quality)
     atomic_write_text(ws.quality_path(task.item), buf.getvalue())
+    rig = rig_record(kept, cfg) if method == "stereo-vo" else \
+        {"status": "kept", "why": f"made by {method}", "yaw_deg": 0.0, "pitch_deg": 0.0, "roll_deg": 0.0,
+         "yaw_sigma_deg": None, "scale_sigma_pct": None, "segments": []}
+    atomic_write_text(ws.rig_path(task.item), json.dumps(rig, indent=1) + "\n")
     lengths = [float(np.linalg.norm(np.diff(s["poses"][:, :3, 3], axis=0), axis=1).sum()) for s in kept]
     ok_rows = [q for q in quality if q["segment"]]
     figures = {"method": method, **extra, "rolling_shutter_ms": cfg.rolling_shutter_ms,
                "skipped_blurred": sum(1 for q in quality if q["event"].startswith("blurred")),
                "segments": len(kept), "frames": sum(len(s["t"]) for s in kept), "length_m": round(sum(lengths), 3),
+               "rig": rig["status"], "yaw_deg": rig["yaw_deg"], "yaw_sigma_deg": rig["yaw_sigma_deg"],
+               "scale_sigma_pct": rig["scale_sigma_pct"], "rig_s": rig.get("seconds", 0.0),
                "dropped": dropped, "ends": [s["end"] for s in segments], "fps": round(len(ok_rows) / max(seconds, 1e-6), 1),
                "median_inliers": float(np.median([q["inliers"] for q in ok_rows])) if ok_rows else 0.0,
                "median_reproj_px": float(np.nanmedian([q["reproj_px"] for q in ok_rows])) if ok_rows else None}
@@ -208,10 +266,10 @@ def run(task: Task, ctx: StageContext) -> Outcome:
         tried = f"{extra['fallback_from']}; colmap fallback: " if "fallback_from" in extra else ""
         raise Filtered(f"no tracked segment of {cfg.min_segment_s:g} s: {tried}" + ("; ".join(dropped) or "nothing tracked"),
                        figures)
-    return Outcome(figures=figures, outputs=[*paths, ws.quality_path(task.item)])
+    return Outcome(figures=figures, outputs=[*paths, ws.quality_path(task.item), ws.rig_path(task.item)])
 
 
 STAGE = Stage("odometry", "clip", run, upstream="filter", settings=OdometryConfig,
-              outputs="odometry/<clip_id>[.k].tum, <clip_id>.quality.csv",
+              outputs="odometry/<clip_id>[.k].tum, <clip_id>.quality.csv, <clip_id>.rig.json",
               help="Metric trajectories of the kept spans by stereo visual odometry, pycolmap as the fallback (TUM files).",
-              summary=partial(show, ("segments", "length_m")))
+              summary=partial(show, ("segments", "length_m", "scale_sigma_pct")))

@@ -87,8 +87,10 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     timer = Timer()
     t0 = time.perf_counter()
     try:
+        rp = ws.rig_path(task.item)
         rows = build_rows(clip, task.item, task.video_id, segments, cfg,
-                          FilterDecision.load(fj) if fj.is_file() else None, timer)
+                          FilterDecision.load(fj) if fj.is_file() else None, timer,
+                          rig=json.loads(rp.read_text()) if rp.is_file() else None)
     except RowsError as e:
         raise ItemFailed(str(e)) from None
     relabelled = None

@@ -1,0 +1,188 @@
+"""The rig's self-calibration (issue 27): the labels' metric scale through the whole pipeline.
+
+Whole synthetic VR180 files (960-px equirect eyes, 12 s at 10 fps), each walk with its own lens
+misalignment, through probe and rectify (the stage's own function: its misalignment fit leaves a
+residual yaw of a few thousandths of a degree), then the odometry stage's VO with the rig's
+self-calibration off and on: the scale error and ATE against the renderer's truth, the refined
+yaw against the truth's residual, and whether the stated 2-sigma covers the measured scale
+error. Conditions: clean; a camera (25-30 ms rolling shutter, 6-8 ms exposure, exposure and
+white-balance steps, a colour gap between the eyes); a streaming re-encode (VP9 at 12 Mb/s for
+4K, 2 s keyframes). Beds are rendered once into data/bench/selfcal (cached)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+BEDS = Path("data/bench/selfcal")
+# walk -> (synth settings, the right lens's misalignment XYZ degrees): turns both ways, crowds,
+# an s-curve around two obstacles, a straight street, so that nothing is tuned on one walk
+WALKS = {
+    "turn-41": (dict(preset="walk", seed=41, first_straight_m=4.0), [0.25, -0.35, 0.2]),
+    "crowd-42": (dict(preset="crowd", seed=42, first_straight_m=5.0), [0.1, 0.4, -0.15]),
+    "left-43": (dict(preset="walk", seed=43, first_straight_m=4.0, mirror=True), [-0.2, 0.2, 0.3]),
+    "scurve-44": (dict(preset="walk", seed=44, turn_deg=0.0, detours=[[4.0, 0.8], [10.0, -0.8]]), [0.3, -0.6, 0.1]),
+    "crowd-45": (dict(preset="crowd", seed=45, first_straight_m=4.0, mirror=True), [0.0, 0.7, 0.25]),
+    "straight-46": (dict(preset="straight", seed=46), [-0.3, -0.25, -0.2]),
+}
+EYE_COLOUR = [1.04, 1.0, 0.95]
+CONDITIONS = {
+    "clean": {},
+    "camera": dict(rolling_shutter_ms=25.0, exposure_ms=6.0, exposure_samples=3, exposure_steps=3,
+                   white_balance_steps=2, eye_colour=EYE_COLOUR),
+    "stream": dict(stream_mbps_4k=12.0),
+}
+BASE = dict(seconds=12.0, fps=10.0, eye_width=960, eye_height=960)
+
+
+def bed(walk: str, condition: str) -> tuple[Path, Path]:
+    """Render and rectify one bed if missing; (its clip folder, its ground-truth folder)."""
+    from benchmarks.rectify import first_clip
+    from stereourban.clips import RectifiedClip
+    from stereourban.stages.rectify import RectifyConfig, rectify_clip
+    from stereourban.synth.video import SynthConfig, render_video
+    from stereourban.workspace import atomic_dir
+
+    kw, mis = WALKS[walk]
+    name = f"{walk}-{condition}"
+    cfg = SynthConfig(**BASE, **kw, **CONDITIONS[condition], misalignment_deg=mis)
+    media = BEDS / f"{name}.{cfg.container}"
+    if not media.is_file():
+        render_video(cfg, BEDS, name, jobs=2, progress=False)
+    clip_dir = BEDS / "clips" / name
+    if not RectifiedClip(clip_dir).exists():
+        p, plan = first_clip(str(media), 60.0)
+        with atomic_dir(clip_dir) as tmp:
+            rectify_clip(str(media), p, plan, RectifyConfig(), tmp, cfg.baseline_m, False)
+    return clip_dir, BEDS / f"{name}.gt"
+
+
+# the readout the model is told per condition (the camera's 25 ms; 0: a global shutter)
+READOUT_MS = {"clean": 0.0, "camera": 25.0, "stream": 0.0}
+
+
+def make_beds(conditions=tuple(CONDITIONS)) -> None:
+    for cond in conditions:
+        for walk in WALKS:
+            t0 = time.perf_counter()
+            bed(walk, cond)
+            print(f"bed {walk}-{cond}: {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+def bench(conditions=tuple(CONDITIONS)) -> dict:
+    """Every bed (rendered and rectified when missing) with the self-calibration off and on; with
+    a rolling shutter, the model on as well."""
+    from stereourban.clips import RectifiedClip
+
+    rows = []
+    for cond in conditions:
+        for walk in WALKS:
+            clip_dir, gt = bed(walk, cond)
+            frames = [(t, left, right) for _, t, left, right in RectifiedClip(clip_dir).pairs(gray=True)]
+            for ms in dict.fromkeys([0.0, READOUT_MS[cond]]):
+                for cal in (False, True):
+                    rows.append({"walk": walk, "condition": cond, **run_clip(clip_dir, gt, cal, ms, frames)})
+    return {"beds": dict(BASE, walks={w: {"synth": kw, "misalignment_deg": m} for w, (kw, m) in WALKS.items()},
+                         conditions=CONDITIONS), "rows": rows, "summary": summarise(rows)}
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Per condition, model and calibration: mean / worst |scale| and ATE, the yaw's error against
+    the truth, and the share of clips whose stated 2-sigma covers the measured scale error."""
+    out = {}
+    for cond in dict.fromkeys(r["condition"] for r in rows):
+        for ms in dict.fromkeys(r["model_ms"] for r in rows if r["condition"] == cond):
+            for cal in (False, True):
+                sel = [r for r in rows if r["condition"] == cond and r["model_ms"] == ms and r["calibrate"] == cal]
+                if not sel:
+                    continue
+                key = f"{cond}{f', model {ms:g} ms' if ms else ''}, self-calibration {'on' if cal else 'off'}"
+                scale = [abs(r["scale_pct"]) for r in sel]
+                rec = {"walks": len(sel), "mean_abs_scale_pct": round(float(np.mean(scale)), 3),
+                       "max_abs_scale_pct": round(float(max(scale)), 3),
+                       "mean_ate_pct": round(float(np.mean([r["ate_pct_of_length"] for r in sel])), 3),
+                       "max_ate_pct": round(float(max(r["ate_pct_of_length"] for r in sel)), 3),
+                       "mean_vo_fps": round(float(np.mean([r["vo_fps"] for r in sel])), 1)}
+                if cal:
+                    yaw = [abs(r["yaw_error_deg"]) for r in sel]
+                    sig = [r["rig"]["scale_sigma_pct"] for r in sel]
+                    rec.update(refined=sum(r["rig"]["status"] == "refined" for r in sel),
+                               mean_abs_yaw_error_deg=round(float(np.mean(yaw)), 5),
+                               max_abs_yaw_error_deg=round(float(max(yaw)), 5),
+                               mean_scale_sigma_pct=round(float(np.mean(sig)), 3),
+                               two_sigma_covers=round(float(np.mean([a <= 2 * s for a, s in zip(scale, sig)])), 3),
+                               mean_rig_s=round(float(np.mean([r["rig_s"] for r in sel])), 2))
+                out[key] = rec
+    return out
+
+
+def lines(report: dict) -> list[str]:
+    out = []
+    for k, v in report.get("summary", {}).items():
+        line = (f"selfcal {k}: |scale| {v['mean_abs_scale_pct']} % (worst {v['max_abs_scale_pct']}), "
+                f"ATE {v['mean_ate_pct']} % (worst {v['max_ate_pct']}) over {v['walks']} walks")
+        if "two_sigma_covers" in v:
+            line += (f"; yaw error {v['mean_abs_yaw_error_deg']} deg (worst {v['max_abs_yaw_error_deg']}), "
+                     f"2-sigma covers {100 * v['two_sigma_covers']:.0f} %, fit {v['mean_rig_s']} s")
+        out.append(line)
+    return out
+
+
+if __name__ == "__main__":
+    import sys
+
+    make_beds(tuple(sys.argv[1:]) or tuple(CONDITIONS))
+
+
+def true_residual_deg(clip_dir: Path, gt_dir: Path) -> np.ndarray:
+    """The right lens's rotation left after rectify's fit, from the renderer's truth (degrees,
+    rotation vector x, y, z): the rectified right view is of R_fit R_true^T (X - B e_x)."""
+    from scipy.spatial.transform import Rotation
+
+    from stereourban.clips import RectifiedClip
+    from stereourban.geometry.poses import rot_xyz_deg
+
+    R_fit = np.asarray(RectifiedClip(clip_dir).calib["R_right_in_left"], float)
+    R_true = rot_xyz_deg(json.loads((gt_dir / "rig.json").read_text())["misalignment_deg_xyz"])
+    return np.degrees(Rotation.from_matrix(R_fit @ R_true.T).as_rotvec())
+
+
+def run_clip(clip_dir: Path, gt_dir: Path, calibrate: bool, rolling_shutter_ms: float = 0.0, frames=None) -> dict:
+    """The odometry stage's VO and (``calibrate``) its rig self-calibration on one bed clip."""
+    from benchmarks.odometry import accuracy_of
+    from stereourban.clips import RectifiedClip
+    from stereourban.odometry.stereo_vo import StereoVO, grid_row_time
+    from stereourban.stages.odometry import OdometryConfig, rig_settings
+
+    clip = RectifiedClip(clip_dir)
+    cal = clip.calib
+    fx, fy, cx, cy = cal["K"]
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    frames = frames if frames is not None else [(t, left, right) for _, t, left, right in clip.pairs(gray=True)]
+    cfg = OdometryConfig(rolling_shutter_ms=rolling_shutter_ms)
+    vo = StereoVO(K, cal["baseline_m"], cfg, row_time=grid_row_time(cal["row_time"]))
+    ts, lost = [], ""
+    t0 = time.perf_counter()
+    for t, left, right in frames:
+        res = vo.process(left, right, t)
+        if res.ok:
+            ts.append(t)
+        elif not res.skipped:
+            lost = res.reason
+            break
+    vo_s = time.perf_counter() - t0
+    row = {"frames": len(ts), "of": len(frames), "lost": lost, "vo_fps": round(len(ts) / vo_s, 1),
+           "model_ms": rolling_shutter_ms, "calibrate": calibrate}
+    if calibrate:
+        fit = vo.self_calibrate(**rig_settings(cfg))
+        rec = fit.record()
+        truth = true_residual_deg(clip_dir, gt_dir)
+        row.update(rig=rec, true_residual_deg=[round(float(v), 6) for v in truth],
+                   yaw_error_deg=round(rec["yaw_deg"] - float(truth[1]), 6), rig_s=round(fit.seconds, 2))
+    acc = accuracy_of(ts, vo.poses_wc()[: len(ts)], gt_dir / "left.tum")
+    row.update(ate_pct_of_length=round(acc["ate_se3_pct_of_length"], 3), scale_error_pct=round(acc["scale_error_pct"], 3), scale_pct=round(100 * (1 / acc["sim3_scale"] - 1), 3),
+               path_length_m=round(acc["path_length_m"], 2))
+    return row

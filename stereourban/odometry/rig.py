@@ -1,0 +1,374 @@
+"""The stereo rig's self-calibration from the walk: one bundle adjustment of a whole tracked
+segment in which the right lens's residual rotation (what is left after rectify's fit) is an
+unknown shared by every keyframe.
+
+Why: with the baseline along x, the epipolar fit of rectify barely sees a rotation about the
+vertical axis, yet that yaw is a disparity offset of about f * yaw pixels, and every stereo depth
+is off by about yaw * z / B (0.001 degrees is 0.14 % of scale at 5 m). Over a walk the offset
+shows: near points fix the scale through the known baseline, far points' disparities disagree
+with their temporal parallax unless the offset is right. The windowed BA of the VO cannot see
+this (a window spans 2 m of walking); the segment's BA does.
+
+The problem: the keyframes' world-to-camera poses (the first held: the gauge), the points seen
+from two keyframes or more, and the rotation w = (x, y, z) of the right lens (a right observation
+is of exp(w) (X_cam - B e_x)), with a Gaussian prior of ``prior_deg`` on each angle around the
+rectify fit. Levenberg-Marquardt on the Schur complement, as the windowed BA, but sparse in the
+(point, keyframe) blocks since a segment has hundreds of keyframes.
+
+What it states: w's covariance (the inverse of the reduced normal matrix, scaled by the residuals'
+variance and ``sigma_inflation``) and the scale's standard deviation it implies: the variance of
+the least-squares scale of the keyframe centres, from the joint covariance, so the uncertainty of
+the yaw and that of the stereo depths both enter. Where the data cannot tell (a standing clip, a
+featureless corridor), the posterior yaw is no surer than the prior: the status is "kept", the
+VO's own poses stand and no correction is invented.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.spatial.transform import Rotation
+
+from .ba import BLAS, Problem, huber, inv3, robust_cost
+
+
+@dataclass
+class RigFit:
+    """One segment's self-calibration. ``rotvec``: the right lens's rotation after the rectify fit
+    (rad; x pitch, y yaw, z roll), ``cov`` its covariance (rad^2); ``poses_cw``: the refined
+    keyframe poses (F, 4, 4), ``points``: the refined points (all, (P, 3))."""
+
+    status: str  # "refined" or "kept"
+    why: str
+    rotvec: np.ndarray
+    cov: np.ndarray
+    scale_sigma_pct: float
+    scale_change_pct: float  # the refined keyframe centres' scale against the VO's, minus 1 (%)
+    poses_cw: np.ndarray
+    points: np.ndarray
+    keyframes: int
+    points_used: int
+    observations: int
+    reproj_px: float
+    seconds: float = 0.0
+
+    @property
+    def sigma_deg(self) -> np.ndarray:
+        return np.degrees(np.sqrt(np.maximum(np.diag(self.cov), 0.0)))
+
+    def record(self) -> dict:
+        """The contract's rig.json fields (degrees, percent) and the figures behind them."""
+        deg, sd = np.degrees(self.rotvec), self.sigma_deg
+        return {"status": self.status, "why": self.why,
+                "pitch_deg": round(float(deg[0]), 6), "yaw_deg": round(float(deg[1]), 6), "roll_deg": round(float(deg[2]), 6),
+                "pitch_sigma_deg": round(float(sd[0]), 6), "yaw_sigma_deg": round(float(sd[1]), 6),
+                "roll_sigma_deg": round(float(sd[2]), 6), "scale_sigma_pct": round(float(self.scale_sigma_pct), 4),
+                "scale_change_pct": round(float(self.scale_change_pct), 4), "keyframes": self.keyframes,
+                "points": self.points_used, "observations": self.observations,
+                "reproj_px": round(float(self.reproj_px), 4), "seconds": round(self.seconds, 3)}
+
+
+def _skew_rows(v: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """J @ -[v]x row by row, i.e. v x J's rows: (n, 2, 3)."""
+    v = v[:, None, :]
+    out = np.empty_like(J)
+    out[..., 0] = v[..., 1] * J[..., 2] - v[..., 2] * J[..., 1]
+    out[..., 1] = v[..., 2] * J[..., 0] - v[..., 0] * J[..., 2]
+    out[..., 2] = v[..., 0] * J[..., 1] - v[..., 1] * J[..., 0]
+    return out
+
+
+class _System:
+    """The segment's observations and the sparse bookkeeping of its normal equations."""
+
+    def __init__(self, K, baseline, obs_frame, obs_point, uv_l, uv_r, has_r, F, P, motion):
+        self.prob = Problem(K, baseline, obs_frame, obs_point, uv_l, uv_r, has_r, F, P, motion)
+        pr = self.prob
+        self.F, self.P, self.n = F, P, len(pr.f)
+        # (point, keyframe) pairs: one per left observation; a right one shares its left one's
+        key = pr.p * F + pr.f
+        uniq, self.pair_of = np.unique(key, return_inverse=True)
+        self.Q = len(uniq)
+        self.pair_p, self.pair_f = uniq // F, uniq % F
+        self.sum_by_pair = csr_matrix((np.ones(self.n), (self.pair_of, np.arange(self.n))), shape=(self.Q, self.n))
+        self.right = np.arange(pr.n_left, self.n)
+        # the sparse layout of the (6F x 3P) camera-point matrix: block q at (6 f, 3 p)
+        i6, j3 = np.meshgrid(np.arange(6), np.arange(3), indexing="ij")
+        self.cp_rows = (6 * self.pair_f[:, None, None] + i6).ravel()
+        self.cp_cols = (3 * self.pair_p[:, None, None] + j3).ravel()
+
+    def normal(self, R, t, X, rot, w):
+        """Damping-free blocks of the normal equations at (R, t, X, rot) with weights ``w``."""
+        pr, F, P = self.prob, self.F, self.P
+        pr.right_rot = rot
+        res, Jc, Jp, Jproj, Y = pr.linearise(R, t, X, projected=True)
+        r = self.right
+        Jg = np.zeros((self.n, 2, 3))
+        Jg[r] = _skew_rows(Y[r], Jproj[r])  # d pixel / d w: the rotation applied last, exp(dw) R
+        Jw = Jc * w[:, None, None]
+        Hcc, gc = np.empty((F, 6, 6)), np.empty((F, 6))
+        for k, rows in enumerate(pr.rows):
+            A = Jw[rows].reshape(-1, 6)
+            Hcc[k], gc[k] = A.T @ Jc[rows].reshape(-1, 6), A.T @ res[rows].ravel()
+        Jpw = Jp * w[:, None, None]
+        Hpp = np.asarray(pr.sum_by_point @ np.einsum("nki,nkj->nij", Jpw, Jp).reshape(self.n, 9)).reshape(P, 3, 3)
+        gp = np.asarray(pr.sum_by_point @ np.einsum("nki,nk->ni", Jpw, res))
+        Hcp = np.asarray(self.sum_by_pair @ np.einsum("nki,nkj->nij", Jw, Jp).reshape(self.n, 18)).reshape(self.Q, 6, 3)
+        Jgw = Jg[r] * w[r, None, None]
+        Hgg = np.einsum("nki,nkj->ij", Jgw, Jg[r])
+        gg = np.einsum("nki,nk->i", Jgw, res[r])
+        Hcg = np.zeros((F, 6, 3))
+        np.add.at(Hcg, pr.f[r], np.einsum("nki,nkj->nij", Jw[r], Jg[r]))
+        Hpg = np.zeros((P, 3, 3))
+        np.add.at(Hpg, pr.p[r], np.einsum("nki,nkj->nij", Jpw[r], Jg[r]))
+        return res, dict(Hcc=Hcc, gc=gc, Hpp=Hpp, gp=gp, Hcp=Hcp, Hgg=Hgg, gg=gg, Hcg=Hcg, Hpg=Hpg)
+
+    def reduced(self, N: dict, lam: float, prior_info: np.ndarray, prior_grad: np.ndarray):
+        """The camera + rig system with the points eliminated: (A, b, back-substitution pieces)."""
+        F, P = self.F, self.P
+        Hcc, Hpp, Hgg = N["Hcc"].copy(), N["Hpp"].copy(), N["Hgg"] + prior_info
+        for H, m in ((Hcc, 6), (Hpp, 3)):
+            i = np.arange(m)
+            H[:, i, i] = H[:, i, i] * (1 + lam) + 1e-9
+        Hgg = Hgg + np.diag(np.diag(Hgg)) * lam + 1e-12 * np.eye(3)
+        gg = N["gg"] + prior_grad
+        Hpp_inv = inv3(Hpp)
+        Hcp, Hpg, gp = N["Hcp"], N["Hpg"], N["gp"]
+        Yq = Hcp @ Hpp_inv[self.pair_p]  # (Q, 6, 3): Hcp Hpp^-1
+        Ysp = csr_matrix((Yq.ravel(), (self.cp_rows, self.cp_cols)), shape=(6 * F, 3 * P))
+        Hsp = csr_matrix((Hcp.ravel(), (self.cp_rows, self.cp_cols)), shape=(6 * F, 3 * P))
+        A = np.zeros((6 * F + 3, 6 * F + 3))
+        A[:6 * F, :6 * F] = -(Ysp @ Hsp.T).toarray()
+        for k in range(F):
+            A[6 * k:6 * k + 6, 6 * k:6 * k + 6] += Hcc[k]
+        Scg = N["Hcg"].copy()
+        np.add.at(Scg, self.pair_f, -(Yq @ Hpg[self.pair_p]))
+        A[:6 * F, 6 * F:] = Scg.reshape(6 * F, 3)
+        A[6 * F:, :6 * F] = A[:6 * F, 6 * F:].T
+        PinvG = Hpp_inv @ Hpg  # (P, 3, 3)
+        A[6 * F:, 6 * F:] = Hgg - np.einsum("pki,pkj->ij", Hpg, PinvG)
+        bc = N["gc"].copy()
+        np.add.at(bc, self.pair_f, -(Yq @ gp[self.pair_p][:, :, None])[:, :, 0])
+        bg = gg - np.einsum("pki,pk->i", PinvG, gp)
+        b = -np.concatenate([bc.ravel(), bg])
+        return A, b, Hpp_inv
+
+    def back_substitute(self, N, Hpp_inv, dc, dg):
+        """The points' steps from the cameras' and the rig's."""
+        t = -N["gp"] - np.einsum("pij,j->pi", N["Hpg"], dg)
+        contrib = np.einsum("qji,qj->qi", N["Hcp"], dc[self.pair_f])  # Hcp^T dc per pair
+        t -= np.asarray(csr_matrix((np.ones(self.Q), (self.pair_p, np.arange(self.Q))), shape=(self.P, self.Q)) @ contrib)
+        return (Hpp_inv @ t[:, :, None])[:, :, 0]
+
+
+def _scale_gradient(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """d(least-squares scale of the keyframe centres) / d(pose updates): (6F,). A centre is
+    c = -R^T t; with R = exp(dtheta) R, t + dt: dc = -R^T [t]x dtheta - R^T dt."""
+    c = -np.einsum("fji,fj->fi", R, t)
+    a = c - c.mean(0)
+    D = float((a * a).sum())
+    if D <= 1e-12:
+        return np.zeros(6 * len(R))
+    a = a / D
+    g = np.zeros((len(R), 6))
+    tx = np.zeros((len(R), 3, 3))
+    tx[:, 0, 1], tx[:, 0, 2], tx[:, 1, 0] = -t[:, 2], t[:, 1], t[:, 2]
+    tx[:, 1, 2], tx[:, 2, 0], tx[:, 2, 1] = -t[:, 0], -t[:, 1], t[:, 0]
+    RT = R.transpose(0, 2, 1)
+    g[:, :3] = np.einsum("fi,fij->fj", a, -RT @ tx)
+    g[:, 3:] = np.einsum("fi,fij->fj", a, -RT)
+    return g.ravel()
+
+
+def _centre_scale(T_new: np.ndarray, T_old: np.ndarray) -> float:
+    """Least-squares scale of the new keyframe centres against the old ones (both start at the gauge)."""
+    c_new = -np.einsum("fji,fj->fi", T_new[:, :3, :3], T_new[:, :3, 3])
+    c_old = -np.einsum("fji,fj->fi", T_old[:, :3, :3], T_old[:, :3, 3])
+    a, b = c_new - c_new.mean(0), c_old - c_old.mean(0)
+    D = float((b * b).sum())
+    return float((a * b).sum() / D) if D > 1e-12 else 1.0
+
+
+def self_calibrate(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points: np.ndarray, obs_frame: np.ndarray,
+                   obs_point: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray, has_right: np.ndarray,
+                   motion=None, prior_deg: float = 0.01, prior_mean: np.ndarray | None = None,
+                   sigma_inflation: float = 1.0, refined_ratio: float = 0.5, max_points: int = 8000,
+                   min_disparity_px: float = 3.0, min_path_m: float = 2.0,
+                   huber_px: float = 1.0, reject_px: float = 3.0, rounds: int = 2, iterations: int = 10,
+                   tol_rad: float = 2e-7) -> RigFit:
+    """Adjust a segment's keyframes (world-to-camera (F, 4, 4), the first fixed), its points and
+    the right lens's rotation together; observations as ``ba.bundle_adjust`` takes them.
+    ``prior_mean``: the rotation's prior (rad, default none: the rectify fit), ``prior_deg`` its
+    standard deviation per angle; ``min_disparity_px``: the creating disparity a point needs to
+    enter (below); ``min_path_m``: the least walk (keyframe centres) that can tell anything. The status is "refined" when the posterior yaw's standard
+    deviation is below ``refined_ratio`` of the prior's, else "kept" (the VO's poses returned)."""
+    import time
+
+    t0 = time.perf_counter()
+    with BLAS.limit(limits=1, user_api="blas"):
+        fit = _self_calibrate(K, baseline, np.asarray(poses_cw, float), np.asarray(points, float), obs_frame, obs_point,
+                              uv_left, uv_right, has_right, motion, prior_deg, prior_mean, sigma_inflation, refined_ratio,
+                              max_points, min_disparity_px, min_path_m, huber_px, reject_px, rounds, iterations,
+                              tol_rad)
+    fit.seconds = time.perf_counter() - t0
+    return fit
+
+
+def _kept(why, poses_cw, points, prior_rad, prior_mean, F, P=0, n=0, reproj=float("nan"), cov=None, scale_sigma=float("nan")):
+    cov = np.eye(3) * prior_rad**2 if cov is None else cov
+    return RigFit("kept", why, np.zeros(3) if prior_mean is None else np.asarray(prior_mean, float), cov, scale_sigma, 0.0,
+                  poses_cw, points, F, P, n, reproj)
+
+
+def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left, uv_right, has_right, motion,
+                    prior_deg, prior_mean, sigma_inflation, refined_ratio, max_points, min_disparity_px, min_path_m, huber_px,
+                    reject_px, rounds, iterations, tol_rad) -> RigFit:
+    F = len(poses_cw)
+    prior_rad = np.radians(prior_deg)
+    w0 = np.zeros(3) if prior_mean is None else np.asarray(prior_mean, float)
+    if F < 3:
+        return _kept(f"{F} keyframes: too short to tell", poses_cw, points, prior_rad, prior_mean, F)
+    centres = -np.einsum("fji,fj->fi", poses_cw[:, :3, :3], poses_cw[:, :3, 3])
+    path = float(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum())
+    if path < min_path_m:  # standing, or turning on the spot: no parallax sets the depths apart from the offset
+        return _kept(f"the camera moved {path:.1f} m (< {min_path_m:g} m): no parallax to tell the yaw from",
+                     poses_cw, points, prior_rad, prior_mean, F)
+    # the points seen from two keyframes or more (a one-keyframe point adds nothing to the rig:
+    # its depth absorbs any disparity offset), at most max_points of them, the longest tracks first
+    # A point enters the VO's map by a stereo match of more than its min_disparity_px, and later
+    # matches over that cut are kept: near the cut the kept disparities are biased high (noise
+    # decides which survive), as if the lens had a yaw (measured: -0.005 degrees on the clean
+    # beds). So the fit takes only points created at ``min_disparity_px`` or more here (walking
+    # forward, their later disparities only grow, far above the VO's cut) and never the creating
+    # match itself, which the selection conditions.
+    all_frame, all_point = obs_frame, obs_point
+    first = np.full(len(points), np.iinfo(np.int64).max)
+    np.minimum.at(first, obs_point, obs_frame)
+    is_first = obs_frame == first[obs_point]
+    d0 = np.full(len(points), -np.inf)
+    made = is_first & has_right
+    d0[obs_point[made]] = uv_left[made, 0] - uv_right[made, 0]
+    ok = d0[obs_point] >= min_disparity_px
+    obs_frame, obs_point, uv_left, uv_right, is_first = (a[ok] for a in (obs_frame, obs_point, uv_left, uv_right, is_first))
+    has_right = has_right[ok] & ~is_first
+    motion = None if motion is None else (motion[0][ok], motion[1][ok])
+    n_frames = np.bincount(obs_point, minlength=len(points))
+    n_right = np.bincount(obs_point[has_right], minlength=len(points))
+    cand = np.flatnonzero((n_frames >= 2) & (n_frames + n_right >= 3))
+    if len(cand) > max_points:
+        order = np.lexsort((cand, -n_frames[cand]))  # deterministic: longest first, then by id
+        cand = np.sort(cand[order[:max_points]])
+    P = len(cand)
+    if P < 50:
+        return _kept(f"{P} points seen from two keyframes: too few to tell", poses_cw, points, prior_rad, prior_mean, F, P)
+    new_id = np.full(len(points), -1)
+    new_id[cand] = np.arange(P)
+    take = new_id[obs_point] >= 0
+    mo = None if motion is None else (motion[0][take], motion[1][take])
+    sysm = _System(K, baseline, obs_frame[take], new_id[obs_point[take]], uv_left[take], uv_right[take],
+                   has_right[take], F, P, mo)
+    prob = sysm.prob
+    R, t, X = poses_cw[:, :3, :3].copy(), poses_cw[:, :3, 3].copy(), points[cand].copy()
+    rot = Rotation.from_rotvec(w0).as_matrix()
+    info = np.eye(3) / prior_rad**2
+
+    def cost_of(R, t, X, rot, active):
+        prob.right_rot = rot
+        err = np.linalg.norm(prob.residuals(R, t, X), axis=1)
+        dw = Rotation.from_matrix(rot).as_rotvec() - w0
+        return robust_cost(err, active, huber_px) + 0.5 * float(dw @ info @ dw), err
+
+    active = np.ones(sysm.n, bool)
+    for _ in range(rounds):
+        lam = 1e-4
+        cost, err = cost_of(R, t, X, rot, active)
+        for _ in range(iterations):
+            w = huber(err, huber_px) * active
+            res, N = sysm.normal(R, t, X, rot, w)
+            dw = Rotation.from_matrix(rot).as_rotvec() - w0
+            A, b, Hpp_inv = sysm.reduced(N, lam, info, info @ dw)
+            x = np.zeros(6 * F + 3)
+            keep = np.r_[np.zeros(6, bool), np.ones(6 * F - 3, bool)]  # frame 0 is the gauge
+            x[keep] = np.linalg.solve(A[np.ix_(keep, keep)], b[keep])
+            dc, dg = x[:6 * F].reshape(F, 6), x[6 * F:]
+            dp = sysm.back_substitute(N, Hpp_inv, dc, dg)
+            R2 = Rotation.from_rotvec(dc[:, :3]).as_matrix() @ R
+            t2, X2, rot2 = t + dc[:, 3:], X + dp, Rotation.from_rotvec(dg).as_matrix() @ rot
+            cost2, err2 = cost_of(R2, t2, X2, rot2, active)
+            if np.isfinite(cost2) and cost2 < cost:
+                # the scale-yaw direction is flat (a 1-sigma move changes the cost by a few 1e-6 of it),
+                # so a cost-change stop ends early there: stop on the step itself
+                done = np.abs(dg).max() < tol_rad and np.abs(dc).max() < 1e3 * tol_rad
+                R, t, X, rot, cost, err = R2, t2, X2, rot2, cost2, err2
+                lam = max(lam / 10, 1e-7)
+                if done:
+                    break
+            else:
+                lam *= 10
+        bad = np.bincount(prob.p, err > reject_px, P) > 0
+        if not (active & bad[prob.p]).any():
+            break
+        active &= ~bad[prob.p]
+    # the covariance at the solution: the reduced system's inverse (the gauge left out), scaled by
+    # the weighted residuals' variance per degree of freedom
+    w = huber(err, huber_px) * active
+    res, N = sysm.normal(R, t, X, rot, w)
+    A, _, _ = sysm.reduced(N, 0.0, info, np.zeros(3))
+    keep = np.r_[np.zeros(6, bool), np.ones(6 * F - 3, bool)]
+    cov_all = np.linalg.inv(A[np.ix_(keep, keep)])
+    dof = max(2 * int(active.sum()) - (6 * (F - 1) + 3 * P + 3), 1)
+    s2 = float(np.sum(w * np.sum(res**2, axis=1))) / dof * sigma_inflation**2
+    cov_all *= s2
+    cov = cov_all[-3:, -3:]
+    g = _scale_gradient(R, t)[6:]
+    gfull = np.concatenate([g, np.zeros(3)])
+    scale_sigma = 100.0 * float(np.sqrt(max(gfull @ cov_all @ gfull, 0.0)))
+    out = np.tile(np.eye(4), (F, 1, 1))
+    out[:, :3, :3], out[:, :3, 3] = R, t
+    rotvec = Rotation.from_matrix(rot).as_rotvec()
+    reproj = float(np.median(err[active])) if active.any() else float("nan")
+    post, prior_sd = float(np.sqrt(cov[1, 1])), float(prior_rad)
+    if not post < refined_ratio * prior_sd:
+        return _kept(f"the walk does not tell the yaw: {np.degrees(post):.4f} deg after, {prior_deg:g} deg before",
+                     poses_cw, points, prior_rad, prior_mean, F, P, int(active.sum()), reproj,
+                     cov=np.diag(np.maximum(np.diag(cov), prior_rad**2)), scale_sigma=scale_sigma)
+    X_all = points.copy()
+    X_all[cand] = X
+    # the points left out keep their place in their first keyframe's camera
+    rest = np.setdiff1d(np.arange(len(points)), cand)
+    if len(rest):
+        first = np.full(len(points), -1)
+        order = np.argsort(all_frame, kind="stable")
+        first[all_point[order][::-1]] = all_frame[order][::-1]
+        f = first[rest]
+        ok = f >= 0
+        rest, f = rest[ok], f[ok]
+        Xc = (poses_cw[f, :3, :3] @ points[rest][:, :, None])[:, :, 0] + poses_cw[f, :3, 3]
+        X_all[rest] = ((Xc - t[f])[:, None, :] @ R[f])[:, 0, :]
+    change = 100.0 * (_centre_scale(out, poses_cw) - 1.0)
+    return RigFit("refined", f"{P} points over {F} keyframes", rotvec, cov, scale_sigma, change, out, X_all, F, P,
+                  int(active.sum()), reproj)
+
+
+def combine(fits: list[RigFit]) -> tuple[np.ndarray, np.ndarray]:
+    """The rig of several segments of one clip: the inverse-variance mean of their refined
+    rotations and its covariance."""
+    use = [f for f in fits if f.status == "refined"]
+    if not use:
+        return np.zeros(3), fits[0].cov if fits else np.eye(3)
+    info = sum(np.linalg.inv(f.cov) for f in use)
+    cov = np.linalg.inv(info)
+    return cov @ sum(np.linalg.inv(f.cov) @ f.rotvec for f in use), cov
+
+
+def disparity_offset(K: np.ndarray, rotvec: np.ndarray, width: int, height: int) -> np.ndarray:
+    """The horizontal shift (px, (H, W)) the right lens's rotation adds to each left pixel's
+    right match: the measured disparity plus this is the rectified one. A rotation moves a ray
+    whatever its depth, so the field is that of the homography K exp(w) K^-1 (taken at the left
+    pixel: it varies by a thousandth of a pixel over a disparity)."""
+    H = K @ Rotation.from_rotvec(rotvec).as_matrix() @ np.linalg.inv(K)
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    p = np.stack([u, v, np.ones_like(u)], -1) @ H.T
+    return (p[..., 0] / p[..., 2] - u).astype(np.float32)

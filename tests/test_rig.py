@@ -1,0 +1,102 @@
+"""The rig's self-calibration (odometry/rig.py): the right lens's residual yaw found from a walk's
+own observations, the scale it fixes, an honest uncertainty, and no correction where the data
+cannot tell."""
+
+import json
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from stereourban.odometry.rig import disparity_offset, self_calibrate
+
+K = np.array([[320.0, 0, 320], [0, 320, 240], [0, 0, 1]])
+B = 0.063
+
+
+def _walk(rng, true_w, step_m=0.45, F=24, P=2500, noise_px=0.08, track=6, sway_m=0.05,
+          turn_rad=0.012):
+    """Keyframes walking down a street (facades at +-6 m, the ground, the street's far end), each
+    point tracked over ``track`` keyframes from a random start; the right view rotated by true_w."""
+    T = []
+    for k in range(F):
+        R = Rotation.from_euler("y", turn_rad * k).as_matrix()
+        c = np.array([sway_m * np.sin(k / 4), 0.0, step_m * k])
+        Tcw = np.eye(4)
+        Tcw[:3, :3], Tcw[:3, 3] = R.T, -R.T @ c
+        T.append(Tcw)
+    T = np.array(T)
+    X = np.stack([rng.choice([-6.0, 6.0], P) + rng.normal(0, 0.3, P), rng.uniform(-3, 1.6, P),
+                  rng.uniform(4, 45, P) + step_m * F / 2], 1)
+    start = rng.integers(0, F - 2, P)
+    Rr = Rotation.from_rotvec(true_w).as_matrix()
+    of, op, ul, ur = [], [], [], []
+    for k in range(F):
+        Xc = X @ T[k, :3, :3].T + T[k, :3, 3]
+        u = Xc[:, :2] / Xc[:, 2:] * 320 + [320, 240]
+        Y = (Xc - [B, 0, 0]) @ Rr.T
+        v = Y[:, :2] / Y[:, 2:] * 320 + [320, 240]
+        ok = (Xc[:, 2] > 1) & (u[:, 0] > 0) & (u[:, 0] < 640) & (u[:, 1] > 0) & (u[:, 1] < 480)
+        idx = np.flatnonzero(ok & (start <= k) & (k < start + track))
+        of.append(np.full(len(idx), k))
+        op.append(idx)
+        ul.append(u[idx] + rng.normal(0, noise_px, (len(idx), 2)))
+        ur.append(v[idx] + rng.normal(0, noise_px, (len(idx), 2)))
+    of, op, ul, ur = map(np.concatenate, (of, op, ul, ur))
+    return T, X, of, op, ul, ur, np.ones(len(of), bool)
+
+
+def _scaled(T, X, s):
+    """The walk as a VO with a scale error s would have it (centres and points scaled)."""
+    T0 = T.copy()
+    for k in range(len(T)):
+        c = -T[k, :3, :3].T @ T[k, :3, 3]
+        T0[k, :3, 3] = -T[k, :3, :3] @ (c * s)
+    return T0, X * s
+
+
+def _scale_vs(T_est, T_true):
+    c = -np.einsum("fji,fj->fi", T_est[:, :3, :3], T_est[:, :3, 3])
+    ct = -np.einsum("fji,fj->fi", T_true[:, :3, :3], T_true[:, :3, 3])
+    return 100 * ((c * ct).sum() / (ct * ct).sum() - 1)
+
+
+def test_the_yaw_is_found_and_the_scale_fixed_within_the_stated_uncertainty():
+    rng = np.random.default_rng(3)
+    true_w = np.radians([0.001, 0.004, -0.002])
+    T, X, of, op, ul, ur, hr = _walk(rng, true_w)
+    T0, X0 = _scaled(T, X, 1.006)  # what a yaw of 0.004 degrees does to a VO's scale, about
+    fit = self_calibrate(K, B, T0, X0, of, op, ul, ur, hr, min_disparity_px=0.0)
+    assert fit.status == "refined", fit.why
+    err = np.degrees(fit.rotvec - true_w)
+    assert abs(err[1]) < 3 * fit.sigma_deg[1] and fit.sigma_deg[1] < 0.001, (err, fit.sigma_deg)
+    scale = _scale_vs(fit.poses_cw, T)
+    assert abs(scale) < 3 * fit.scale_sigma_pct and fit.scale_sigma_pct < 0.3, (scale, fit.scale_sigma_pct)
+    assert abs(fit.scale_change_pct - (100 / 1.006 - 100)) < 3 * fit.scale_sigma_pct
+    rec = fit.record()
+    assert {"status", "yaw_deg", "pitch_deg", "roll_deg", "yaw_sigma_deg", "scale_sigma_pct"} <= set(rec)
+    json.dumps(rec)  # plain numbers
+
+
+def test_a_standing_camera_cannot_tell_the_yaw_and_the_fit_is_kept():
+    # (standing still: every depth can absorb a disparity offset; nothing else sees it)
+    rng = np.random.default_rng(4)
+    T, X, of, op, ul, ur, hr = _walk(rng, np.radians([0.0, 0.004, 0.0]), step_m=0.0, sway_m=0.0, turn_rad=0.0)  # standing
+    fit = self_calibrate(K, B, T, X, of, op, ul, ur, hr, min_disparity_px=0.0)
+    assert fit.status == "kept" and "no parallax" in fit.why, fit.why
+    assert np.array_equal(fit.poses_cw, T) and np.all(fit.rotvec == 0)  # nothing invented
+    assert fit.sigma_deg[1] >= 0.005  # no surer than the prior
+
+
+def test_the_disparity_offset_is_the_right_views_shift_by_the_lens_rotation():
+    w = np.radians([0.0, 0.01, 0.0])
+    off = disparity_offset(K, w, 640, 480)
+    # at the centre a yaw moves the right view by fx * yaw, twice that at the edge of a 90-degree view
+    assert np.isclose(off[240, 320], 320 * w[1], rtol=1e-3)
+    assert np.isclose(off[240, 0], 2 * 320 * w[1], rtol=2e-2)
+    # a point seen by the rotated right lens: its measured disparity plus the offset is the true one
+    X = np.array([1.0, 0.3, 7.0])
+    ul = K @ X / X[2]
+    Y = Rotation.from_rotvec(w).as_matrix() @ (X - [B, 0, 0])
+    ur = K @ Y / Y[2]
+    d_meas = ul[0] - ur[0]
+    assert np.isclose(d_meas + off[int(round(ul[1])), int(round(ul[0]))], 320 * B / 7.0, atol=2e-3)
