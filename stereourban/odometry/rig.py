@@ -67,7 +67,7 @@ class RigFit:
                 "roll_sigma_deg": round(float(sd[2]), 6), "scale_sigma_pct": round(float(self.scale_sigma_pct), 4),
                 "scale_change_pct": round(float(self.scale_change_pct), 4), "keyframes": self.keyframes,
                 "points": self.points_used, "observations": self.observations,
-                "reproj_px": round(float(self.reproj_px), 4), "seconds": round(self.seconds, 3)}
+                "reproj_px": round(float(self.reproj_px), 4)}  # no wall time: outputs are the same on every run
 
 
 def _skew_rows(v: np.ndarray, J: np.ndarray) -> np.ndarray:

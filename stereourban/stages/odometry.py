@@ -195,7 +195,7 @@ def rig_record(segments: list[dict], cfg: OdometryConfig) -> dict:
             "pitch_sigma_deg": round(float(sd[0]), 6), "yaw_sigma_deg": round(float(sd[1]), 6),
             "roll_sigma_deg": round(float(sd[2]), 6),
             "scale_sigma_pct": round(max(float(f.scale_sigma_pct) for f in fits), 4),
-            "seconds": round(sum(f.seconds for f in fits), 3), "segments": [f.record() for f in fits]}
+            "segments": [f.record() for f in fits]}
 
 
 def _describe(segments: list[dict]) -> list[str]:
@@ -258,7 +258,8 @@ def run(task: Task, ctx: StageContext) -> Outcome:
                "skipped_blurred": sum(1 for q in quality if q["event"].startswith("blurred")),
                "segments": len(kept), "frames": sum(len(s["t"]) for s in kept), "length_m": round(sum(lengths), 3),
                "rig": rig["status"], "yaw_deg": rig["yaw_deg"], "yaw_sigma_deg": rig["yaw_sigma_deg"],
-               "scale_sigma_pct": rig["scale_sigma_pct"], "rig_s": rig.get("seconds", 0.0),
+               "scale_sigma_pct": rig["scale_sigma_pct"],
+               "rig_seconds": round(sum(s["rig_fit"].seconds for s in kept if "rig_fit" in s), 3),
                "dropped": dropped, "ends": [s["end"] for s in segments], "fps": round(len(ok_rows) / max(seconds, 1e-6), 1),
                "median_inliers": float(np.median([q["inliers"] for q in ok_rows])) if ok_rows else 0.0,
                "median_reproj_px": float(np.nanmedian([q["reproj_px"] for q in ok_rows])) if ok_rows else None}
