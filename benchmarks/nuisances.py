@@ -114,14 +114,9 @@ def view_frames(walk: str, condition: str) -> tuple[list, np.ndarray, np.ndarray
     return frames, times, gt
 
 
-def run_vo(frames, K, baseline, rolling_shutter_ms: float, row_time, gt_tum: Path) -> dict:
-    """The stage's VO settings on preloaded frames: accuracy against the ground truth and
-    VO-only frames/s."""
-    from benchmarks.odometry import accuracy_of
-    from stereourban.odometry.stereo_vo import StereoVO
-    from stereourban.stages.odometry import OdometryConfig
-
-    vo = StereoVO(K, baseline, OdometryConfig(rolling_shutter_ms=rolling_shutter_ms), row_time=row_time)
+def track(vo, frames) -> tuple[list[float], int, str, float]:
+    """``vo`` over preloaded frames [(t, left, right)] until tracking is lost: the tracked times,
+    the frames skipped as blurred, why it was lost ("" if not) and the wall time (s)."""
     ts, skipped, lost = [], 0, ""
     t0 = time.perf_counter()
     for t, left, right in frames:
@@ -133,7 +128,18 @@ def run_vo(frames, K, baseline, rolling_shutter_ms: float, row_time, gt_tum: Pat
             break
         else:
             ts.append(t)
-    wall = time.perf_counter() - t0
+    return ts, skipped, lost, time.perf_counter() - t0
+
+
+def run_vo(frames, K, baseline, rolling_shutter_ms: float, row_time, gt_tum: Path) -> dict:
+    """The stage's VO settings on preloaded frames: accuracy against the ground truth and
+    VO-only frames/s."""
+    from benchmarks.odometry import accuracy_of
+    from stereourban.odometry.stereo_vo import StereoVO
+    from stereourban.stages.odometry import OdometryConfig
+
+    vo = StereoVO(K, baseline, OdometryConfig(rolling_shutter_ms=rolling_shutter_ms), row_time=row_time)
+    ts, skipped, lost, wall = track(vo, frames)
     acc = accuracy_of(ts, vo.poses_wc(), gt_tum)
     return {"model_ms": rolling_shutter_ms, "frames": len(ts), "of": len(frames), "skipped_blurred": skipped,
             "lost": lost, "vo_fps": round(len(ts) / wall, 1),
@@ -175,35 +181,25 @@ PIPELINE_BASE = dict(seconds=12.0, fps=10.0, eye_width=720, eye_height=720)
 def bench_pipeline() -> list[dict]:
     """Render and rectify (the stage's own function) what is missing, then the VO on each clip
     with the clip's row-time grid."""
-    from benchmarks.rectify import first_clip
+    from benchmarks.rectify import rectified_bed
     from stereourban.clips import RectifiedClip
-    from stereourban.odometry.stereo_vo import grid_row_time
-    from stereourban.stages.rectify import RectifyConfig, rectify_clip
-    from stereourban.synth.video import SynthConfig, render_video
-    from stereourban.workspace import atomic_dir
+    from stereourban.stages.odometry import camera_of
+    from stereourban.stages.rectify import RectifyConfig
+    from stereourban.synth.video import SynthConfig
 
     rows = []
     for walk, kw in PIPELINE_WALKS.items():
         for cond, nuis in PIPELINE_CONDITIONS.items():
             name = f"{walk}-{cond}"
             cfg = SynthConfig(**PIPELINE_BASE, **kw, **nuis)
-            mp4 = PIPELINE / f"{name}.mp4"
-            if not mp4.is_file():
-                render_video(cfg, PIPELINE, name, jobs=2, progress=False)
-            clip_dir = PIPELINE / "clips" / name
-            if not RectifiedClip(clip_dir).exists():
-                p, plan = first_clip(str(mp4), 60.0)
-                with atomic_dir(clip_dir) as tmp:  # 720-px eyes upsampled: the corpus's 2 px bound
-                    rectify_clip(str(mp4), p, plan, RectifyConfig(max_residual_dy_px=2.0), tmp, cfg.baseline_m, False)
-            clip = RectifiedClip(clip_dir)
+            # 720-px eyes upsampled: the corpus's 2 px bound
+            clip = RectifiedClip(rectified_bed(cfg, PIPELINE, name, RectifyConfig(max_residual_dy_px=2.0)))
             cal = clip.calib
-            fx, fy, cx, cy = cal["K"]
-            K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+            K, row_time = camera_of(cal)
             frames = [(t, left, right) for _, t, left, right in clip.pairs(gray=True)]
             for m in [0.0] + ([cfg.rolling_shutter_ms] if cfg.rolling_shutter_ms else []):
                 rows.append({"bed": "pipeline", "walk": walk, "condition": cond,
-                             **run_vo(frames, K, cal["baseline_m"], m, grid_row_time(cal["row_time"]),
-                                      PIPELINE / f"{name}.gt" / "left.tum")})
+                             **run_vo(frames, K, cal["baseline_m"], m, row_time, PIPELINE / f"{name}.gt" / "left.tum")})
     return rows
 
 

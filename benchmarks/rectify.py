@@ -169,6 +169,25 @@ def first_clip(media: str, clip_s: float | None = None):
     return p, plans[0]
 
 
+def rectified_bed(cfg, out_dir: Path, name: str, rectify_cfg=None) -> Path:
+    """A synthetic source rendered to ``out_dir/name`` and its first clip rectified by the stage's
+    own function into ``out_dir/clips/name``, each only when missing; the clip's folder."""
+    from stereourban.clips import RectifiedClip
+    from stereourban.stages.rectify import RectifyConfig, rectify_clip
+    from stereourban.synth.video import render_video
+    from stereourban.workspace import atomic_dir
+
+    media = out_dir / f"{name}.{cfg.container}"
+    if not media.is_file():
+        render_video(cfg, out_dir, name, jobs=2, progress=False)
+    clip_dir = out_dir / "clips" / name
+    if not RectifiedClip(clip_dir).exists():
+        p, plan = first_clip(str(media), 60.0)
+        with atomic_dir(clip_dir) as tmp:
+            rectify_clip(str(media), p, plan, rectify_cfg or RectifyConfig(), tmp, cfg.baseline_m, False)
+    return clip_dir
+
+
 def rectify_first_clip(media: str, out_dir: Path, clip_s: float | None = None, codec: str = "h264",
                        probed=None) -> dict:
     """The rectify stage's own function on that clip, with the default config (but ``codec``);

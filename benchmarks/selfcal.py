@@ -40,23 +40,12 @@ BASE = dict(seconds=12.0, fps=10.0, eye_width=960, eye_height=960)
 
 def bed(walk: str, condition: str) -> tuple[Path, Path]:
     """Render and rectify one bed if missing; (its clip folder, its ground-truth folder)."""
-    from benchmarks.rectify import first_clip
-    from stereourban.clips import RectifiedClip
-    from stereourban.stages.rectify import RectifyConfig, rectify_clip
-    from stereourban.synth.video import SynthConfig, render_video
-    from stereourban.workspace import atomic_dir
+    from benchmarks.rectify import rectified_bed
+    from stereourban.synth.video import SynthConfig
 
     kw, mis = WALKS[walk]
     name = f"{walk}-{condition}"
-    cfg = SynthConfig(**BASE, **kw, **CONDITIONS[condition], misalignment_deg=mis)
-    media = BEDS / f"{name}.{cfg.container}"
-    if not media.is_file():
-        render_video(cfg, BEDS, name, jobs=2, progress=False)
-    clip_dir = BEDS / "clips" / name
-    if not RectifiedClip(clip_dir).exists():
-        p, plan = first_clip(str(media), 60.0)
-        with atomic_dir(clip_dir) as tmp:
-            rectify_clip(str(media), p, plan, RectifyConfig(), tmp, cfg.baseline_m, False)
+    clip_dir = rectified_bed(SynthConfig(**BASE, **kw, **CONDITIONS[condition], misalignment_deg=mis), BEDS, name)
     return clip_dir, BEDS / f"{name}.gt"
 
 
@@ -152,28 +141,19 @@ def true_residual_deg(clip_dir: Path, gt_dir: Path) -> np.ndarray:
 
 def run_clip(clip_dir: Path, gt_dir: Path, calibrate: bool, rolling_shutter_ms: float = 0.0, frames=None) -> dict:
     """The odometry stage's VO and (``calibrate``) its rig self-calibration on one bed clip."""
+    from benchmarks.nuisances import track
     from benchmarks.odometry import accuracy_of
     from stereourban.clips import RectifiedClip
-    from stereourban.odometry.stereo_vo import StereoVO, grid_row_time
-    from stereourban.stages.odometry import OdometryConfig, rig_settings
+    from stereourban.odometry.stereo_vo import StereoVO
+    from stereourban.stages.odometry import OdometryConfig, camera_of, rig_settings
 
     clip = RectifiedClip(clip_dir)
     cal = clip.calib
-    fx, fy, cx, cy = cal["K"]
-    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    K, row_time = camera_of(cal)
     frames = frames if frames is not None else [(t, left, right) for _, t, left, right in clip.pairs(gray=True)]
     cfg = OdometryConfig(rolling_shutter_ms=rolling_shutter_ms)
-    vo = StereoVO(K, cal["baseline_m"], cfg, row_time=grid_row_time(cal["row_time"]))
-    ts, lost = [], ""
-    t0 = time.perf_counter()
-    for t, left, right in frames:
-        res = vo.process(left, right, t)
-        if res.ok:
-            ts.append(t)
-        elif not res.skipped:
-            lost = res.reason
-            break
-    vo_s = time.perf_counter() - t0
+    vo = StereoVO(K, cal["baseline_m"], cfg, row_time=row_time)
+    ts, _, lost, vo_s = track(vo, frames)
     row = {"frames": len(ts), "of": len(frames), "lost": lost, "vo_fps": round(len(ts) / vo_s, 1),
            "model_ms": rolling_shutter_ms, "calibrate": calibrate}
     if calibrate:
@@ -183,6 +163,7 @@ def run_clip(clip_dir: Path, gt_dir: Path, calibrate: bool, rolling_shutter_ms: 
         row.update(rig=rec, true_residual_deg=[round(float(v), 6) for v in truth],
                    yaw_error_deg=round(rec["yaw_deg"] - float(truth[1]), 6), rig_s=round(fit.seconds, 2))
     acc = accuracy_of(ts, vo.poses_wc()[: len(ts)], gt_dir / "left.tum")
-    row.update(ate_pct_of_length=round(acc["ate_se3_pct_of_length"], 3), scale_error_pct=round(acc["scale_error_pct"], 3), scale_pct=round(100 * (1 / acc["sim3_scale"] - 1), 3),
-               path_length_m=round(acc["path_length_m"], 2))
+    # scale_pct: signed, the estimate's length over the truth's minus 1 (evo's Sim(3) scale maps it onto the truth)
+    row.update(ate_pct_of_length=round(acc["ate_se3_pct_of_length"], 3), scale_error_pct=round(acc["scale_error_pct"], 3),
+               scale_pct=round(100 * (1 / acc["sim3_scale"] - 1), 3), path_length_m=round(acc["path_length_m"], 2))
     return row

@@ -34,7 +34,11 @@ class Problem:
     ``rows[k]``: the rows of frame k (per-frame products are small GEMMs); ``sum_by_*``: 0/1
     sparse matrices that add per-observation blocks up per point and per (point, frame) pair."""
 
-    def __init__(self, K, baseline, obs_frame, obs_point, uv_left, uv_right, has_right, F=0, P=0, motion=None):
+    def __init__(self, K, baseline, obs_frame, obs_point, uv_left, uv_right, has_right, F=0, P=0, motion=None,
+                 pairs: bool = True):
+        """``F``, ``P``: the frame and point counts, to build ``sum_by_point`` and (``pairs``)
+        ``sum_by_pair``, whose P * F rows suit a window, not a whole segment (odometry/rig.py
+        sums its pairs itself)."""
         from scipy.sparse import csr_matrix
 
         r = np.flatnonzero(has_right)
@@ -57,7 +61,8 @@ class Problem:
         if F and P:
             n, ones, cols = len(self.f), np.ones(len(self.f)), np.arange(len(self.f))
             self.sum_by_point = csr_matrix((ones, (self.p, cols)), shape=(P, n))
-            self.sum_by_pair = csr_matrix((ones, (self.p * F + self.f, cols)), shape=(P * F, n))
+            if pairs:
+                self.sum_by_pair = csr_matrix((ones, (self.p * F + self.f, cols)), shape=(P * F, n))
 
     def camera_points(self, R, t, X):
         """Each observation's point in its (row's) camera, before the right view's shift: (R X, X_cam)."""
@@ -110,12 +115,9 @@ class Problem:
             M = self.motion[0]
             J[:, 0] = a[:, None] * M[:, 0] + c[:, None] * M[:, 2]
             J[:, 1] = b[:, None] * M[:, 1] + d[:, None] * M[:, 2]
-        # d exp(dtheta) R X / d dtheta = -[R X]x, and a @ -[v]x = v x a, row by row
-        v = RX[:, None, :]
+        # d exp(dtheta) R X / d dtheta = -[R X]x
         Jc = np.empty((n, 2, 6))
-        Jc[:, :, 0] = v[..., 1] * J[..., 2] - v[..., 2] * J[..., 1]
-        Jc[:, :, 1] = v[..., 2] * J[..., 0] - v[..., 0] * J[..., 2]
-        Jc[:, :, 2] = v[..., 0] * J[..., 1] - v[..., 1] * J[..., 0]
+        Jc[:, :, :3] = rotation_jacobian(RX, J)
         Jc[:, :, 3:] = J
         Jp = None
         if points:
@@ -127,6 +129,17 @@ class Problem:
         Jproj = np.zeros((n, 2, 3))
         Jproj[:, 0, 0], Jproj[:, 0, 2], Jproj[:, 1, 1], Jproj[:, 1, 2] = a, c, b, d
         return res, Jc, Jp, Jproj, np.stack([x, y, z], 1)
+
+
+def rotation_jacobian(v: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """d pixel / d dtheta of pixels J = d pixel / d v (n, 2, 3) at points v (n, 3) rotated as
+    exp(dtheta) v: J @ -[v]x, and a @ -[v]x = v x a, row by row (n, 2, 3)."""
+    v = v[:, None, :]
+    out = np.empty(J.shape)
+    out[..., 0] = v[..., 1] * J[..., 2] - v[..., 2] * J[..., 1]
+    out[..., 1] = v[..., 2] * J[..., 0] - v[..., 0] * J[..., 2]
+    out[..., 2] = v[..., 0] * J[..., 1] - v[..., 1] * J[..., 0]
+    return out
 
 
 def inv3(H: np.ndarray) -> np.ndarray:

@@ -25,13 +25,14 @@ VO's own poses stand and no correction is invented.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.spatial.transform import Rotation
 
-from .ba import BLAS, Problem, huber, inv3, robust_cost
+from .ba import BLAS, Problem, huber, inv3, robust_cost, rotation_jacobian
 
 
 @dataclass
@@ -60,31 +61,32 @@ class RigFit:
 
     def record(self) -> dict:
         """The contract's rig.json fields (degrees, percent) and the figures behind them."""
-        deg, sd = np.degrees(self.rotvec), self.sigma_deg
-        return {"status": self.status, "why": self.why,
-                "pitch_deg": round(float(deg[0]), 6), "yaw_deg": round(float(deg[1]), 6), "roll_deg": round(float(deg[2]), 6),
-                "pitch_sigma_deg": round(float(sd[0]), 6), "yaw_sigma_deg": round(float(sd[1]), 6),
-                "roll_sigma_deg": round(float(sd[2]), 6), "scale_sigma_pct": round(float(self.scale_sigma_pct), 4),
+        return {"status": self.status, "why": self.why, **rotation_fields(self.rotvec, self.cov),
+                "scale_sigma_pct": round(float(self.scale_sigma_pct), 4),
                 "scale_change_pct": round(float(self.scale_change_pct), 4), "keyframes": self.keyframes,
                 "points": self.points_used, "observations": self.observations,
                 "reproj_px": round(float(self.reproj_px), 4)}  # no wall time: outputs are the same on every run
 
 
-def _skew_rows(v: np.ndarray, J: np.ndarray) -> np.ndarray:
-    """J @ -[v]x row by row, i.e. v x J's rows: (n, 2, 3)."""
-    v = v[:, None, :]
-    out = np.empty_like(J)
-    out[..., 0] = v[..., 1] * J[..., 2] - v[..., 2] * J[..., 1]
-    out[..., 1] = v[..., 2] * J[..., 0] - v[..., 0] * J[..., 2]
-    out[..., 2] = v[..., 0] * J[..., 1] - v[..., 1] * J[..., 0]
-    return out
+def rotation_fields(rotvec: np.ndarray, cov: np.ndarray) -> dict:
+    """A lens rotation (rad, x pitch, y yaw, z roll) and its covariance as rig.json's angles and
+    standard deviations, degrees."""
+    deg, sd = np.degrees(rotvec), np.degrees(np.sqrt(np.maximum(np.diag(cov), 0.0)))
+    return {"pitch_deg": round(float(deg[0]), 6), "yaw_deg": round(float(deg[1]), 6), "roll_deg": round(float(deg[2]), 6),
+            "pitch_sigma_deg": round(float(sd[0]), 6), "yaw_sigma_deg": round(float(sd[1]), 6),
+            "roll_sigma_deg": round(float(sd[2]), 6)}
+
+
+def _centres(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Camera centres -R^T t of world-to-camera rotations (F, 3, 3) and translations (F, 3)."""
+    return -np.einsum("fji,fj->fi", R, t)
 
 
 class _System:
     """The segment's observations and the sparse bookkeeping of its normal equations."""
 
     def __init__(self, K, baseline, obs_frame, obs_point, uv_l, uv_r, has_r, F, P, motion):
-        self.prob = Problem(K, baseline, obs_frame, obs_point, uv_l, uv_r, has_r, F, P, motion)
+        self.prob = Problem(K, baseline, obs_frame, obs_point, uv_l, uv_r, has_r, F, P, motion, pairs=False)
         pr = self.prob
         self.F, self.P, self.n = F, P, len(pr.f)
         # (point, keyframe) pairs: one per left observation; a right one shares its left one's
@@ -93,6 +95,7 @@ class _System:
         self.Q = len(uniq)
         self.pair_p, self.pair_f = uniq // F, uniq % F
         self.sum_by_pair = csr_matrix((np.ones(self.n), (self.pair_of, np.arange(self.n))), shape=(self.Q, self.n))
+        self.pairs_by_point = csr_matrix((np.ones(self.Q), (self.pair_p, np.arange(self.Q))), shape=(P, self.Q))
         self.right = np.arange(pr.n_left, self.n)
         # the sparse layout of the (6F x 3P) camera-point matrix: block q at (6 f, 3 p)
         i6, j3 = np.meshgrid(np.arange(6), np.arange(3), indexing="ij")
@@ -106,7 +109,7 @@ class _System:
         res, Jc, Jp, Jproj, Y = pr.linearise(R, t, X, projected=True)
         r = self.right
         Jg = np.zeros((self.n, 2, 3))
-        Jg[r] = _skew_rows(Y[r], Jproj[r])  # d pixel / d w: the rotation applied last, exp(dw) R
+        Jg[r] = rotation_jacobian(Y[r], Jproj[r])  # d pixel / d w: the rotation applied last, exp(dw) R
         Jw = Jc * w[:, None, None]
         Hcc, gc = np.empty((F, 6, 6)), np.empty((F, 6))
         for k, rows in enumerate(pr.rows):
@@ -159,14 +162,14 @@ class _System:
         """The points' steps from the cameras' and the rig's."""
         t = -N["gp"] - np.einsum("pij,j->pi", N["Hpg"], dg)
         contrib = np.einsum("qji,qj->qi", N["Hcp"], dc[self.pair_f])  # Hcp^T dc per pair
-        t -= np.asarray(csr_matrix((np.ones(self.Q), (self.pair_p, np.arange(self.Q))), shape=(self.P, self.Q)) @ contrib)
+        t -= np.asarray(self.pairs_by_point @ contrib)
         return (Hpp_inv @ t[:, :, None])[:, :, 0]
 
 
 def _scale_gradient(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """d(least-squares scale of the keyframe centres) / d(pose updates): (6F,). A centre is
     c = -R^T t; with R = exp(dtheta) R, t + dt: dc = -R^T [t]x dtheta - R^T dt."""
-    c = -np.einsum("fji,fj->fi", R, t)
+    c = _centres(R, t)
     a = c - c.mean(0)
     D = float((a * a).sum())
     if D <= 1e-12:
@@ -184,8 +187,7 @@ def _scale_gradient(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 def _centre_scale(T_new: np.ndarray, T_old: np.ndarray) -> float:
     """Least-squares scale of the new keyframe centres against the old ones (both start at the gauge)."""
-    c_new = -np.einsum("fji,fj->fi", T_new[:, :3, :3], T_new[:, :3, 3])
-    c_old = -np.einsum("fji,fj->fi", T_old[:, :3, :3], T_old[:, :3, 3])
+    c_new, c_old = _centres(T_new[:, :3, :3], T_new[:, :3, 3]), _centres(T_old[:, :3, :3], T_old[:, :3, 3])
     a, b = c_new - c_new.mean(0), c_old - c_old.mean(0)
     D = float((b * b).sum())
     return float((a * b).sum() / D) if D > 1e-12 else 1.0
@@ -202,10 +204,9 @@ def self_calibrate(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points:
     the right lens's rotation together; observations as ``ba.bundle_adjust`` takes them.
     ``prior_mean``: the rotation's prior (rad, default none: the rectify fit), ``prior_deg`` its
     standard deviation per angle; ``min_disparity_px``: the creating disparity a point needs to
-    enter (below); ``min_path_m``: the least walk (keyframe centres) that can tell anything. The status is "refined" when the posterior yaw's standard
-    deviation is below ``refined_ratio`` of the prior's, else "kept" (the VO's poses returned)."""
-    import time
-
+    enter (below); ``min_path_m``: the least walk (keyframe centres) that can tell anything. The
+    status is "refined" when the posterior yaw's standard deviation is below ``refined_ratio`` of
+    the prior's, else "kept" (the VO's poses returned)."""
     t0 = time.perf_counter()
     with BLAS.limit(limits=1, user_api="blas"):
         fit = _self_calibrate(K, baseline, np.asarray(poses_cw, float), np.asarray(points, float), obs_frame, obs_point,
@@ -216,46 +217,45 @@ def self_calibrate(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points:
     return fit
 
 
-def _kept(why, poses_cw, points, prior_rad, prior_mean, F, P=0, n=0, reproj=float("nan"), cov=None, scale_sigma=float("nan")):
+def _kept(why, poses_cw, points, prior_rad, prior_mean, F, P=0, n=0, reproj=float("nan"), cov=None,
+          scale_sigma=float("nan")):
+    """A fit that leaves the segment as the VO made it: the prior's rotation and (unless the
+    solve gave one) the prior's covariance."""
     cov = np.eye(3) * prior_rad**2 if cov is None else cov
     return RigFit("kept", why, np.zeros(3) if prior_mean is None else np.asarray(prior_mean, float), cov, scale_sigma, 0.0,
                   poses_cw, points, F, P, n, reproj)
 
 
 def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left, uv_right, has_right, motion,
-                    prior_deg, prior_mean, sigma_inflation, refined_ratio, max_points, min_disparity_px, min_path_m, huber_px,
-                    reject_px, rounds, iterations, tol_rad) -> RigFit:
+                    prior_deg, prior_mean, sigma_inflation, refined_ratio, max_points, min_disparity_px, min_path_m,
+                    huber_px, reject_px, rounds, iterations, tol_rad) -> RigFit:
     F = len(poses_cw)
     prior_rad = np.radians(prior_deg)
     w0 = np.zeros(3) if prior_mean is None else np.asarray(prior_mean, float)
     if F < 3:
         return _kept(f"{F} keyframes: too short to tell", poses_cw, points, prior_rad, prior_mean, F)
-    centres = -np.einsum("fji,fj->fi", poses_cw[:, :3, :3], poses_cw[:, :3, 3])
-    path = float(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum())
+    path = float(np.linalg.norm(np.diff(_centres(poses_cw[:, :3, :3], poses_cw[:, :3, 3]), axis=0), axis=1).sum())
     if path < min_path_m:  # standing, or turning on the spot: no parallax sets the depths apart from the offset
         return _kept(f"the camera moved {path:.1f} m (< {min_path_m:g} m): no parallax to tell the yaw from",
                      poses_cw, points, prior_rad, prior_mean, F)
-    # the points seen from two keyframes or more (a one-keyframe point adds nothing to the rig:
-    # its depth absorbs any disparity offset), at most max_points of them, the longest tracks first
     # A point enters the VO's map by a stereo match of more than its min_disparity_px, and later
     # matches over that cut are kept: near the cut the kept disparities are biased high (noise
     # decides which survive), as if the lens had a yaw (measured: -0.005 degrees on the clean
     # beds). So the fit takes only points created at ``min_disparity_px`` or more here (walking
     # forward, their later disparities only grow, far above the VO's cut) and never the creating
     # match itself, which the selection conditions.
-    all_frame, all_point = obs_frame, obs_point
-    first = np.full(len(points), np.iinfo(np.int64).max)
+    first = np.full(len(points), np.iinfo(np.int64).max)  # each point's first keyframe
     np.minimum.at(first, obs_point, obs_frame)
     is_first = obs_frame == first[obs_point]
     d0 = np.full(len(points), -np.inf)
     made = is_first & has_right
     d0[obs_point[made]] = uv_left[made, 0] - uv_right[made, 0]
     ok = d0[obs_point] >= min_disparity_px
-    obs_frame, obs_point, uv_left, uv_right, is_first = (a[ok] for a in (obs_frame, obs_point, uv_left, uv_right, is_first))
-    has_right = has_right[ok] & ~is_first
-    motion = None if motion is None else (motion[0][ok], motion[1][ok])
-    n_frames = np.bincount(obs_point, minlength=len(points))
-    n_right = np.bincount(obs_point[has_right], minlength=len(points))
+    has_right = has_right & ~is_first
+    # of those, the points seen from two keyframes or more (a one-keyframe point adds nothing to
+    # the rig: its depth absorbs any disparity offset), at most max_points, the longest tracks first
+    n_frames = np.bincount(obs_point[ok], minlength=len(points))
+    n_right = np.bincount(obs_point[ok & has_right], minlength=len(points))
     cand = np.flatnonzero((n_frames >= 2) & (n_frames + n_right >= 3))
     if len(cand) > max_points:
         order = np.lexsort((cand, -n_frames[cand]))  # deterministic: longest first, then by id
@@ -265,7 +265,7 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
         return _kept(f"{P} points seen from two keyframes: too few to tell", poses_cw, points, prior_rad, prior_mean, F, P)
     new_id = np.full(len(points), -1)
     new_id[cand] = np.arange(P)
-    take = new_id[obs_point] >= 0
+    take = ok & (new_id[obs_point] >= 0)
     mo = None if motion is None else (motion[0][take], motion[1][take])
     sysm = _System(K, baseline, obs_frame[take], new_id[obs_point[take]], uv_left[take], uv_right[take],
                    has_right[take], F, P, mo)
@@ -280,6 +280,7 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
         dw = Rotation.from_matrix(rot).as_rotvec() - w0
         return robust_cost(err, active, huber_px) + 0.5 * float(dw @ info @ dw), err
 
+    keep = np.r_[np.zeros(6, bool), np.ones(6 * F - 3, bool)]  # frame 0 is the gauge
     active = np.ones(sysm.n, bool)
     for _ in range(rounds):
         lam = 1e-4
@@ -290,7 +291,6 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
             dw = Rotation.from_matrix(rot).as_rotvec() - w0
             A, b, Hpp_inv = sysm.reduced(N, lam, info, info @ dw)
             x = np.zeros(6 * F + 3)
-            keep = np.r_[np.zeros(6, bool), np.ones(6 * F - 3, bool)]  # frame 0 is the gauge
             x[keep] = np.linalg.solve(A[np.ix_(keep, keep)], b[keep])
             dc, dg = x[:6 * F].reshape(F, 6), x[6 * F:]
             dp = sysm.back_substitute(N, Hpp_inv, dc, dg)
@@ -316,15 +316,13 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     w = huber(err, huber_px) * active
     res, N = sysm.normal(R, t, X, rot, w)
     A, _, _ = sysm.reduced(N, 0.0, info, np.zeros(3))
-    keep = np.r_[np.zeros(6, bool), np.ones(6 * F - 3, bool)]
     cov_all = np.linalg.inv(A[np.ix_(keep, keep)])
     dof = max(2 * int(active.sum()) - (6 * (F - 1) + 3 * P + 3), 1)
     s2 = float(np.sum(w * np.sum(res**2, axis=1))) / dof * sigma_inflation**2
     cov_all *= s2
     cov = cov_all[-3:, -3:]
-    g = _scale_gradient(R, t)[6:]
-    gfull = np.concatenate([g, np.zeros(3)])
-    scale_sigma = 100.0 * float(np.sqrt(max(gfull @ cov_all @ gfull, 0.0)))
+    g = np.concatenate([_scale_gradient(R, t)[6:], np.zeros(3)])  # the rig's angles: no direct part
+    scale_sigma = 100.0 * float(np.sqrt(max(g @ cov_all @ g, 0.0)))
     out = np.tile(np.eye(4), (F, 1, 1))
     out[:, :3, :3], out[:, :3, 3] = R, t
     rotvec = Rotation.from_matrix(rot).as_rotvec()
@@ -338,13 +336,9 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     X_all[cand] = X
     # the points left out keep their place in their first keyframe's camera
     rest = np.setdiff1d(np.arange(len(points)), cand)
+    rest = rest[first[rest] < len(poses_cw)]  # (a point without an observation stays as it is)
     if len(rest):
-        first = np.full(len(points), -1)
-        order = np.argsort(all_frame, kind="stable")
-        first[all_point[order][::-1]] = all_frame[order][::-1]
         f = first[rest]
-        ok = f >= 0
-        rest, f = rest[ok], f[ok]
         Xc = (poses_cw[f, :3, :3] @ points[rest][:, :, None])[:, :, 0] + poses_cw[f, :3, 3]
         X_all[rest] = ((Xc - t[f])[:, None, :] @ R[f])[:, 0, :]
     change = 100.0 * (_centre_scale(out, poses_cw) - 1.0)

@@ -37,6 +37,7 @@ from ..config import setting
 from ..filters.decision import FilterDecision
 from ..geometry.poses import write_tum
 from ..odometry.colmap_sfm import ColmapSettings
+from ..odometry.rig import combine, rotation_fields
 from ..odometry.stereo_vo import StereoVO, VOSettings, estimate_readout, grid_row_time
 from ..workspace import atomic_write_text
 from .base import Filtered, Outcome, Stage, StageContext, Task, show
@@ -66,8 +67,9 @@ class OdometryConfig(VOSettings):
     rig_prior_deg: float = setting(0.01, above=0)  # prior standard deviation of each angle around the rectify fit
     # the yaw counts as told by the walk when its posterior standard deviation is below this share of the prior's
     rig_refined_ratio: float = setting(0.5, above=0, at_most=1)
-    # the residuals' noise model understates correlated errors (tracking, compression): the stated
-    # standard deviations are the covariance's times this (measured on make bench ONLY=selfcal)
+    # the stated standard deviations are the covariance's times this: the residuals' noise model
+    # may understate correlated errors (tracking, compression). 1: on make bench ONLY=selfcal's clean
+    # beds the 2-sigma covered every clip's scale error
     rig_sigma_inflation: float = setting(1.0, at_least=1)
     rig_max_points: int = setting(8000, at_least=100)  # points in the adjustment, the longest tracks first
     # points created with a smaller disparity stay out (the VO's own cut biases disparities near it)
@@ -87,7 +89,7 @@ def _in_span(spans: list[list[float]]):
     return lambda t: next((k for k, (a, b) in enumerate(spans) if a - 1e-6 <= t < b), None)
 
 
-def _camera(cal: dict):
+def camera_of(cal: dict):
     """(K, row_time) of a clip's calibration; row_time None (the equirect eye's) for clips
     rectified before calib.json had its ``row_time`` grid."""
     fx, fy, cx, cy = cal["K"]
@@ -98,7 +100,7 @@ def _camera(cal: dict):
 def readout_of(clip: RectifiedClip, spans: list[list[float]], cfg: OdometryConfig) -> dict:
     """``estimate_readout`` on the clip's first ``estimate_frames`` frames inside a kept span."""
     cal = clip.calib
-    K, row_time = _camera(cal)
+    K, row_time = camera_of(cal)
     span_of, frames = _in_span(spans), []
     for _, t, left, right in clip.pairs(gray=True):
         if span_of(t) is not None:
@@ -113,7 +115,7 @@ def track_clip(clip: RectifiedClip, spans: list[list[float]], cfg: OdometryConfi
     per-frame quality rows for the kept spans. Each segment long enough to keep is
     self-calibrated (``self_calibrate``) once it has ended, before its poses are taken."""
     cal = clip.calib
-    K, row_time = _camera(cal)
+    K, row_time = camera_of(cal)
     segments: list[dict] = []
     quality: list[dict] = []
     vo, times, prev = None, [], None
@@ -174,26 +176,22 @@ def _long_enough(segment: dict, cfg) -> bool:
     return segment["t"][-1] - segment["t"][0] >= cfg.min_segment_s - 1e-6
 
 
+def _unrefined(why: str) -> dict:
+    """rig.json of a clip no self-calibration ran on: rectify's fit stands, of unknown certainty."""
+    return {"status": "kept", "why": why, "yaw_deg": 0.0, "pitch_deg": 0.0, "roll_deg": 0.0,
+            "yaw_sigma_deg": None, "scale_sigma_pct": None, "segments": []}
+
+
 def rig_record(segments: list[dict], cfg: OdometryConfig) -> dict:
     """The clip's rig (``W/odometry/<clip_id>.rig.json``): the inverse-variance mean of its kept
     segments' refined rotations (each segment's labels come from its own), the largest of their
     scale uncertainties, and each segment's record."""
-    from ..odometry.rig import combine
-
     fits = [s["rig_fit"] for s in segments if "rig_fit" in s]
     if not fits:
-        why = "self-calibration off (odometry.self_calibrate)" if not cfg.self_calibrate else "no segment to calibrate"
-        return {"status": "kept", "why": why, "yaw_deg": 0.0, "pitch_deg": 0.0, "roll_deg": 0.0,
-                "yaw_sigma_deg": None, "scale_sigma_pct": None, "segments": []}
-    mean, cov = combine(fits)
-    sd = np.degrees(np.sqrt(np.maximum(np.diag(cov), 0)))
-    refined = [f for f in fits if f.status == "refined"]
-    deg = np.degrees(mean)
-    return {"status": "refined" if refined else "kept",
-            "why": "; ".join(f.why for f in fits),
-            "pitch_deg": round(float(deg[0]), 6), "yaw_deg": round(float(deg[1]), 6), "roll_deg": round(float(deg[2]), 6),
-            "pitch_sigma_deg": round(float(sd[0]), 6), "yaw_sigma_deg": round(float(sd[1]), 6),
-            "roll_sigma_deg": round(float(sd[2]), 6),
+        return _unrefined("self-calibration off (odometry.self_calibrate)" if not cfg.self_calibrate
+                          else "no segment to calibrate")
+    return {"status": "refined" if any(f.status == "refined" for f in fits) else "kept",
+            "why": "; ".join(f.why for f in fits), **rotation_fields(*combine(fits)),
             "scale_sigma_pct": round(max(float(f.scale_sigma_pct) for f in fits), 4),
             "segments": [f.record() for f in fits]}
 
@@ -248,9 +246,7 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     w.writeheader()
     w.writerows(quality)
     atomic_write_text(ws.quality_path(task.item), buf.getvalue())
-    rig = rig_record(kept, cfg) if method == "stereo-vo" else \
-        {"status": "kept", "why": f"made by {method}", "yaw_deg": 0.0, "pitch_deg": 0.0, "roll_deg": 0.0,
-         "yaw_sigma_deg": None, "scale_sigma_pct": None, "segments": []}
+    rig = rig_record(kept, cfg) if method == "stereo-vo" else _unrefined(f"made by {method}")
     atomic_write_text(ws.rig_path(task.item), json.dumps(rig, indent=1) + "\n")
     lengths = [float(np.linalg.norm(np.diff(s["poses"][:, :3, 3], axis=0), axis=1).sum()) for s in kept]
     ok_rows = [q for q in quality if q["segment"]]
