@@ -97,12 +97,14 @@ def summarise(rows: list[dict]) -> dict:
                        "mean_vo_fps": round(float(np.mean([r["vo_fps"] for r in sel])), 1)}
                 if cal:
                     yaw = [abs(r["yaw_error_deg"]) for r in sel]
-                    sig = [r["rig"]["scale_sigma_pct"] for r in sel]
-                    rec.update(refined=sum(r["rig"]["status"] == "refined" for r in sel),
+                    # the coverage of the clips that state an uncertainty (a kept fit may not)
+                    stated = [(a, r["rig"]["scale_sigma_pct"]) for a, r in zip(scale, sel)
+                              if r["rig"]["scale_sigma_pct"] is not None]
+                    rec.update(refined=sum(r["rig"]["status"] == "refined" for r in sel), stated=len(stated),
                                mean_abs_yaw_error_deg=round(float(np.mean(yaw)), 5),
                                max_abs_yaw_error_deg=round(float(max(yaw)), 5),
-                               mean_scale_sigma_pct=round(float(np.mean(sig)), 3),
-                               two_sigma_covers=round(float(np.mean([a <= 2 * s for a, s in zip(scale, sig)])), 3),
+                               mean_scale_sigma_pct=round(float(np.mean([s for _, s in stated])), 3) if stated else None,
+                               two_sigma_covers=round(float(np.mean([a <= 2 * s for a, s in stated])), 3) if stated else None,
                                mean_rig_s=round(float(np.mean([r["rig_s"] for r in sel])), 2))
                 out[key] = rec
     return out
@@ -113,9 +115,11 @@ def lines(report: dict) -> list[str]:
     for k, v in report.get("summary", {}).items():
         line = (f"selfcal {k}: |scale| {v['mean_abs_scale_pct']} % (worst {v['max_abs_scale_pct']}), "
                 f"ATE {v['mean_ate_pct']} % (worst {v['max_ate_pct']}) over {v['walks']} walks")
-        if "two_sigma_covers" in v:
-            line += (f"; yaw error {v['mean_abs_yaw_error_deg']} deg (worst {v['max_abs_yaw_error_deg']}), "
-                     f"2-sigma covers {100 * v['two_sigma_covers']:.0f} %, fit {v['mean_rig_s']} s")
+        if "refined" in v:
+            covers = "-" if v["two_sigma_covers"] is None else f"{100 * v['two_sigma_covers']:.0f} %"
+            line += (f"; refined {v['refined']}/{v['walks']}, yaw error {v['mean_abs_yaw_error_deg']} deg "
+                     f"(worst {v['max_abs_yaw_error_deg']}), 2-sigma covers {covers} of the {v['stated']} that state it, "
+                     f"fit {v['mean_rig_s']} s")
         out.append(line)
     return out
 

@@ -87,6 +87,15 @@ def test_a_standing_camera_cannot_tell_the_yaw_and_the_fit_is_kept():
     assert fit.sigma_deg[1] >= 0.005  # no surer than the prior
 
 
+def test_a_keyframe_nothing_holds_keeps_the_vo_poses():
+    rng = np.random.default_rng(5)
+    T, X, of, op, ul, ur, hr = _walk(rng, np.radians([0.0, 0.004, 0.0]))
+    lost = of == 10  # a keyframe whose matches all fell below the fit's disparity cut (a streamed walk's)
+    fit = self_calibrate(K, B, T, X, *(a[~lost] for a in (of, op, ul, ur, hr)), min_disparity_px=0.0)
+    assert fit.status == "kept" and "keyframe 10 of 24 has 0 observations" in fit.why, fit.why
+    assert np.array_equal(fit.poses_cw, T) and fit.record()["scale_sigma_pct"] is None  # plain JSON: no NaN
+
+
 def test_the_disparity_offset_is_the_right_views_shift_by_the_lens_rotation():
     w = np.radians([0.0, 0.01, 0.0])
     off = disparity_offset(K, w, 640, 480)

@@ -62,7 +62,7 @@ class RigFit:
     def record(self) -> dict:
         """The contract's rig.json fields (degrees, percent) and the figures behind them."""
         return {"status": self.status, "why": self.why, **rotation_fields(self.rotvec, self.cov),
-                "scale_sigma_pct": round(float(self.scale_sigma_pct), 4),
+                "scale_sigma_pct": round(float(self.scale_sigma_pct), 4) if np.isfinite(self.scale_sigma_pct) else None,
                 "scale_change_pct": round(float(self.scale_change_pct), 4), "keyframes": self.keyframes,
                 "points": self.points_used, "observations": self.observations,
                 "reproj_px": round(float(self.reproj_px), 4)}  # no wall time: outputs are the same on every run
@@ -197,22 +197,24 @@ def self_calibrate(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points:
                    obs_point: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray, has_right: np.ndarray,
                    motion=None, prior_deg: float = 0.01, prior_mean: np.ndarray | None = None,
                    sigma_inflation: float = 1.0, refined_ratio: float = 0.5, max_points: int = 8000,
-                   min_disparity_px: float = 3.0, min_path_m: float = 2.0,
+                   min_disparity_px: float = 3.0, min_path_m: float = 2.0, min_keyframe_obs: int = 10,
                    huber_px: float = 1.0, reject_px: float = 3.0, rounds: int = 2, iterations: int = 10,
                    tol_rad: float = 2e-7) -> RigFit:
     """Adjust a segment's keyframes (world-to-camera (F, 4, 4), the first fixed), its points and
     the right lens's rotation together; observations as ``ba.bundle_adjust`` takes them.
     ``prior_mean``: the rotation's prior (rad, default none: the rectify fit), ``prior_deg`` its
     standard deviation per angle; ``min_disparity_px``: the creating disparity a point needs to
-    enter (below); ``min_path_m``: the least walk (keyframe centres) that can tell anything. The
+    enter (below); ``min_path_m``: the least walk (keyframe centres) that can tell anything;
+    ``min_keyframe_obs``: the fewest observations a keyframe needs in the fit, else nothing holds
+    the segment's chain there (a streamed walk's keyframes after a blur keep a handful). The
     status is "refined" when the posterior yaw's standard deviation is below ``refined_ratio`` of
     the prior's, else "kept" (the VO's poses returned)."""
     t0 = time.perf_counter()
     with BLAS.limit(limits=1, user_api="blas"):
         fit = _self_calibrate(K, baseline, np.asarray(poses_cw, float), np.asarray(points, float), obs_frame, obs_point,
                               uv_left, uv_right, has_right, motion, prior_deg, prior_mean, sigma_inflation, refined_ratio,
-                              max_points, min_disparity_px, min_path_m, huber_px, reject_px, rounds, iterations,
-                              tol_rad)
+                              max_points, min_disparity_px, min_path_m, min_keyframe_obs, huber_px, reject_px,
+                              rounds, iterations, tol_rad)
     fit.seconds = time.perf_counter() - t0
     return fit
 
@@ -228,7 +230,7 @@ def _kept(why, poses_cw, points, prior_rad, prior_mean, F, P=0, n=0, reproj=floa
 
 def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left, uv_right, has_right, motion,
                     prior_deg, prior_mean, sigma_inflation, refined_ratio, max_points, min_disparity_px, min_path_m,
-                    huber_px, reject_px, rounds, iterations, tol_rad) -> RigFit:
+                    min_keyframe_obs, huber_px, reject_px, rounds, iterations, tol_rad) -> RigFit:
     F = len(poses_cw)
     prior_rad = np.radians(prior_deg)
     w0 = np.zeros(3) if prior_mean is None else np.asarray(prior_mean, float)
@@ -266,6 +268,11 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     new_id = np.full(len(points), -1)
     new_id[cand] = np.arange(P)
     take = ok & (new_id[obs_point] >= 0)
+    per_kf = np.bincount(obs_frame[take], minlength=F)
+    weak = int(np.argmin(per_kf[1:])) + 1  # the gauge keyframe is held anyway
+    if per_kf[weak] < min_keyframe_obs:  # its pose would float (measured: a 0.4 % ATE became 2.5 %)
+        return _kept(f"keyframe {weak} of {F} has {per_kf[weak]} observations in the fit (< {min_keyframe_obs}): "
+                     "nothing holds the segment together there", poses_cw, points, prior_rad, prior_mean, F, P)
     mo = None if motion is None else (motion[0][take], motion[1][take])
     sysm = _System(K, baseline, obs_frame[take], new_id[obs_point[take]], uv_left[take], uv_right[take],
                    has_right[take], F, P, mo)

@@ -190,9 +190,11 @@ def rig_record(segments: list[dict], cfg: OdometryConfig) -> dict:
     if not fits:
         return _unrefined("self-calibration off (odometry.self_calibrate)" if not cfg.self_calibrate
                           else "no segment to calibrate")
+    sig = [float(f.scale_sigma_pct) for f in fits]
     return {"status": "refined" if any(f.status == "refined" for f in fits) else "kept",
             "why": "; ".join(f.why for f in fits), **rotation_fields(*combine(fits)),
-            "scale_sigma_pct": round(max(float(f.scale_sigma_pct) for f in fits), 4),
+            # unknown (None) when a segment's fit could not state it: that segment's labels are unrated
+            "scale_sigma_pct": round(max(sig), 4) if all(np.isfinite(sig)) else None,
             "segments": [f.record() for f in fits]}
 
 
