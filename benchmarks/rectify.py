@@ -355,7 +355,7 @@ def per_eye_mesh(eye_px: int, out_w: int, out_h: int, hfov: float = 90.0) -> dic
     from stereourban.video import mesh as M
 
     pin = Pinhole.from_hfov(out_w, out_h, hfov)
-    payload = M.encode_mshp([M.equirect_lattice(180.0, 180.0, 1.0)])
+    payload = M.encode_mshp([M.equirect_lattice(180.0, 180.0)])
     t0 = time.perf_counter()
     (m,) = M.parse_mshp(payload)
     eye, _ = MeshEye.from_mesh(m.xyz, m.uv, m.triangles(), eye_px, eye_px)

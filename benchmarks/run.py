@@ -147,7 +147,7 @@ def main() -> None:
         sample = Path(args.sample)
         report["rectify_per_eye_mesh"] = [rb.per_eye_mesh(2880, 960, 720)]
         av1 = rb.make_av1_source(sample, Path("data/bench/av1-3840x1920.mp4"))
-        lattice = M.encode_mshp([M.equirect_lattice(180.0, 180.0, 1.0)])
+        lattice = M.encode_mshp([M.equirect_lattice(180.0, 180.0)])
         av1_equi = rb.loop_source(av1, Path("data/bench/av1-60s.mp4"), 5)
         av1_mesh = rb.loop_source(av1, Path("data/bench/av1-60s-mesh.mp4"), 5, mesh=lattice)
         hevc = rb.make_hevc_source(sample, Path("data/bench/hevc-5760x2880.mp4"), (5760, 2880), 10.0)

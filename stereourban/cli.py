@@ -4,6 +4,7 @@ others ran; 2: bad usage, config or manifest, before anything is written)."""
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import json
 import sys
@@ -15,7 +16,7 @@ import typer
 from . import __version__
 from .config import ConfigError
 from .manifest import ManifestError, Source, load_manifest, write_manifest
-from .workspace import Workspace, atomic_write_text
+from .workspace import Workspace, WorkspaceBusy, atomic_write_text
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,
                   help="StereoUrban: Internet VR180 walking videos -> a metric stereo navigation dataset.")
@@ -43,7 +44,8 @@ def _check_executor(kind: str, what: str) -> None:
 
 
 def _prepare(manifest: Path, workspace: Path, config: Optional[Path], executor: Optional[str], quiet: bool,
-             stages: list, options: dict, address: Optional[str] = None) -> tuple[list[Source], Workspace, object]:
+             stages: list, options: dict, address: Optional[str] = None, held: Optional[contextlib.ExitStack] = None,
+             command: str = "") -> tuple[list[Source], Workspace, object]:
     """Validate everything (config, manifest, each stage's setup: models present) before writing anything."""
     from .pipeline import dump_config, load_config
 
@@ -69,6 +71,11 @@ def _prepare(manifest: Path, workspace: Path, config: Optional[Path], executor: 
     if quiet:
         cfg.executor.progress = False
     ws = Workspace(workspace)
+    if held is not None:  # nothing is written before the lock is ours
+        try:
+            held.enter_context(ws.lock(command))
+        except WorkspaceBusy as e:
+            _fail(str(e))
     ws.clean_temporaries()
     atomic_write_text(ws.config_path, dump_config(cfg))  # the resolved config, next to the outputs
     write_manifest(ws.manifest_path, sources)  # what inspect lists as pending
@@ -78,12 +85,18 @@ def _prepare(manifest: Path, workspace: Path, config: Optional[Path], executor: 
 def _run_stages(names: list[str], manifest: Path, workspace: Path, config: Optional[Path], jobs: Optional[int],
                 force: bool, executor: Optional[str], quiet: bool, address: Optional[str] = None,
                 **options) -> None:
+    with contextlib.ExitStack() as held:  # the workspace lock, from the config it writes to its last stage
+        _stages_held(names, manifest, workspace, config, jobs, force, executor, quiet, address, options, held)
+
+
+def _stages_held(names, manifest, workspace, config, jobs, force, executor, quiet, address, options, held) -> None:
     from .executor import run_stage
     from .pipeline import GRAPH
     from .stages.base import StageContext
 
     stages = [GRAPH.get(n) for n in names]
-    sources, ws, cfg = _prepare(manifest, workspace, config, executor, quiet, stages, options, address)
+    sources, ws, cfg = _prepare(manifest, workspace, config, executor, quiet, stages, options, address,
+                                held, " ".join(["stereourban", *names]))
     ctx = StageContext(ws, cfg, force)
     failed = 0
     try:
@@ -305,7 +318,7 @@ def rehydrate_cmd(annotations: Path = typer.Option(..., "--annotations", help="A
             _check_executor(executor, "--executor")
         report = rehydrate(annotations, workspace, jobs=jobs or 1, progress=not quiet, executor=executor or "local",
                            echo=lambda m: typer.echo(m, err=True))
-    except (ReleaseError, ConfigError) as e:
+    except (ReleaseError, ConfigError, WorkspaceBusy) as e:
         _fail(str(e))
     bad = {v: r for v, r in report["videos"].items() if r["status"] != "done"}
     if as_json:

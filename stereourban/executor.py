@@ -104,7 +104,7 @@ def run_stage(stage: Stage, sources: list[Source], ctx: StageContext, *, later: 
     their outcomes for it, so they run again too."""
     ws = ctx.workspace
     summary = StageSummary(stage.name)
-    with Ledger(ws.ledger_path) as ledger:
+    with ws.lock(f"stage {stage.name}"), Ledger(ws.ledger_path) as ledger:
         todo = []
         for task in ready_tasks(stage, sources, ctx, ledger):
             entry = ledger.get(stage.name, task.item)

@@ -1,18 +1,25 @@
 """Rebuild a workspace from an annotations release (``stereourban rehydrate``).
 
-1. The release is checked whole (``release.load_release``: every file's size and sha256), and its
-   pipeline config, manifest rows and per-clip records are laid into ``W/release/``.
+1. The release is checked whole (``release.load_release``: every file's size and sha256) and every
+   id and file name in it against the manifest's rules (``release.check_names``: nothing can be
+   written outside the workspace, whatever the release says); then its pipeline config, manifest
+   rows and per-clip records are laid into ``W/release/``.
 2. ``download`` fetches each source again through yt-dlp, the released format id first;
-   ``probe`` reads it; ``verify`` compares it with the release: resolution, fps and duration must
-   match (a changed video would shift every label in time or scale), the sha256 is reported
-   (a site may re-mux the same stream). A video that is gone, private or changed stops there, with
-   its reason in the ledger and in ``W/rehydrate.json``; the others go on.
-3. ``rectify`` cuts the released clips (spans, sampled frames) with the released lens rotation.
+   ``probe`` reads it; ``verify`` compares it with the release: resolution, fps, duration, layout,
+   projection (field of view, crop offset, pose, mesh digest) and three frames' fingerprints
+   (``release.fingerprint``) must match (a changed video would shift every label in time or
+   scale), the sha256 is reported (a site may re-mux the same stream).
+   A video that is gone, private or changed stops there, with its reason in the ledger and in
+   ``W/rehydrate.json``; the others go on.
+3. ``rectify`` cuts the released clips (spans, sampled frames) with the released lens rotation:
+   the plans reach it as task arguments from here, so ``stereourban run`` on the same workspace
+   plans as always.
 4. ``filter`` and ``odometry`` are not run again: their released decisions and trajectories are
    restored (the TUM files byte for byte), after checking that the rebuilt clip sampled the
    released frames.
 5. ``shard`` rebuilds images, depth and tracks; the label columns are the release's
-   (``release.apply_labels``), and its figures count rows whose rebuilt labels differed.
+   (``release.apply_labels``). A clip whose rebuilt labels differ is reported as ``differs``
+   with the count of differing rows.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ import csv
 import io
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -31,12 +39,13 @@ from .executor import run_stage
 from .geometry.poses import TUM_COLUMNS, tum_text
 from .ledger import DONE, Ledger
 from .manifest import Source, write_manifest
-from .release import LABEL_COLUMNS, RELEASE, ReleaseError, load_release
+from .release import LABEL_COLUMNS, RELEASE, ReleaseError, check_names, hamming, load_release, source_fingerprints
 from .stages import download, probe, rectify, shard
 from .stages.base import ItemFailed, Outcome, Stage, StageContext, Task, source_args
 from .workspace import ClipFiles, Workspace, atomic_dir, atomic_write_json, atomic_write_text, file_sha256, read_json
 
 ORDER = ("download", "probe", "verify", "rectify", "filter", "odometry", "shard")
+MAX_HAMMING = 10  # of a frame fingerprint's 64 bits: re-encodes stay within ~4, other pictures ~32
 
 
 def _source_record(ws: Workspace, video_id: str) -> Path:
@@ -59,13 +68,39 @@ def verify_source(task: Task, ctx: StageContext) -> Outcome:
         differ.append(f"fps {got['fps']:.3f}, released {want['fps']:.3f}")
     if abs(got["duration_s"] - want["duration_s"]) > max(0.05, 1.5 / want["fps"]):
         differ.append(f"duration {got['duration_s']:.3f} s, released {want['duration_s']:.3f} s")
+    rp = want.get("probe") or {}
+    for key, what in (("layout", "layout"), ("projection", "projection"), ("eye_hfov_deg", "eye field of view"),
+                      ("eye_vfov_deg", "eye vertical field of view"), ("eye_offset_deg", "crop offset"),
+                      ("pose_ypr_deg", "projection pose"), ("fisheye_fov_deg", "fisheye field of view")):
+        if key in rp and not _close(got.get(key), rp[key]):
+            differ.append(f"{what} {got.get(key)}, released {rp[key]}")
+    mesh_got, mesh_want = (got.get("mesh") or {}).get("digest"), (rp.get("mesh") or {}).get("digest")
+    if "mesh" in rp and mesh_got != mesh_want:
+        differ.append(f"mesh digest {str(mesh_got)[:12]}, released {str(mesh_want)[:12]}")
     media = ws.media_path(task.video_id)
+    want_fp = json.loads(want.get("fingerprints_json") or "{}")
+    if want_fp and not differ:
+        got_fp = source_fingerprints(media, float(rp.get("duration_s") or want["duration_s"]), len(want_fp))
+        far = {t: hamming(got_fp[t], h) if t in got_fp else 64 for t, h in want_fp.items()}
+        far = {t: d for t, d in far.items() if d > MAX_HAMMING}
+        if far:
+            t, d = next(iter(far.items()))
+            differ.append(f"the pictures differ (the frame at {t} s: {d} of 64 fingerprint bits, at most "
+                          f"{MAX_HAMMING} allowed)")
     same_bytes = media.stat().st_size == want["bytes"] and file_sha256(media) == want["sha256"]
     figures = {"same_bytes": same_bytes, "format_id": read_json(ws.download_record(task.video_id)).get("format_id"),
                "released_format_id": want["format_id"]}
     if differ:
         raise ItemFailed("changed source: " + "; ".join(differ) + " (labels would not fit it; not rebuilt)", figures)
     return Outcome(figures=figures, outputs=[])
+
+
+def _close(a: Any, b: Any) -> bool:
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return abs(a - b) <= 1e-3
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b))
+    return a == b
 
 
 VERIFY = Stage("verify", "video", verify_source, upstream="probe", args=source_args,
@@ -120,6 +155,16 @@ RESTORE_FILTER = Stage("filter", "clip", restore_filter, upstream="rectify", hel
 RESTORE_ODOMETRY = Stage("odometry", "clip", restore_odometry, upstream="filter", help="The released trajectories.")
 
 
+def _rectify_args(item: str, source: Source, ws: Workspace) -> dict[str, Any]:
+    """The released clips of a video (their records' paths): rectify cuts those, not its own plan."""
+    return {**source_args(item, source, ws), "released": [str(p) for p in ws.released_clips(source.video_id)]}
+
+
+def _shard_args(item: str, source: Source, ws: Workspace) -> dict[str, Any]:
+    rows = ws.released_rows(item)
+    return {"released_rows": str(rows) if rows.is_file() else ""}
+
+
 def lay_out(rel, ws: Workspace) -> list[Source]:
     """Put the release's records into ``W/release/`` (one folder, swapped in whole); the manifest rows."""
     clips = rel.table("clips")
@@ -143,7 +188,9 @@ def lay_out(rel, ws: Workspace) -> list[Source]:
             sources.append(Source.from_row(row))
             p = tmp / "sources" / f"{s['video_id']}.json"
             p.parent.mkdir(parents=True, exist_ok=True)
-            p.write_text(json.dumps({k: v for k, v in s.items() if k not in ("probe_json",)}, indent=1))
+            rec = {k: v for k, v in s.items() if k not in ("probe_json",)}
+            rec["probe"] = json.loads(s["probe_json"]) if s.get("probe_json") else {}
+            p.write_text(json.dumps(rec, indent=1))
         for c in clips:
             fr = sorted(frames.get(c["clip_id"], []), key=lambda r: r["frame_index"])
             rec = {"clip_id": c["clip_id"], "video_id": c["video_id"], "start_s": c["start_s"], "end_s": c["end_s"],
@@ -187,10 +234,15 @@ def _report(ws: Workspace, sources: list[Source]) -> dict[str, Any]:
                         break
                 e = led.get("shard", c)
                 if e is not None and e.status == DONE:
-                    cs["labels_recomputed_differently"] = e.figures.get("release_rows_recomputed_differently")
+                    n = e.figures.get("release_rows_recomputed_differently")
+                    cs["labels_recomputed_differently"] = n
+                    if n:
+                        cs.update(status="differs", reason=f"{n} of {e.figures.get('rows')} rows' labels rebuilt "
+                                  "differently from the release (the released labels are kept)")
                 vid["clips"][c] = cs
             if vid["status"] == "done" and any(c["status"] != "done" for c in vid["clips"].values()):
-                vid.update(status="failed", stage="clips", reason="; ".join(
+                failed = any(c["status"] not in ("done", "differs") for c in vid["clips"].values())
+                vid.update(status="failed" if failed else "differs", stage="clips", reason="; ".join(
                     f"{k}: {v['reason']}" for k, v in vid["clips"].items() if v["status"] != "done"))
             out[s.video_id] = vid
     return out
@@ -199,11 +251,18 @@ def _report(ws: Workspace, sources: list[Source]) -> dict[str, Any]:
 def rehydrate(release_dir: str | Path, workspace: str | Path, jobs: int = 1, progress: bool = True,
               executor: str = "local", echo=print) -> dict[str, Any]:
     """Rebuild ``workspace`` from the release in ``release_dir``; returns (and writes to
-    ``W/rehydrate.json``) the per-video report. Raises ReleaseError for a damaged release."""
+    ``W/rehydrate.json``) the per-video report. Raises ReleaseError for a damaged or hostile
+    release (nothing written), WorkspaceBusy when another process holds the workspace."""
+    rel = load_release(release_dir)
+    check_names(rel)
+    ws = Workspace(workspace)
+    with ws.lock("rehydrate"):
+        return _rehydrate(rel, ws, release_dir, jobs, progress, executor, echo)
+
+
+def _rehydrate(rel, ws: Workspace, release_dir, jobs: int, progress: bool, executor: str, echo) -> dict[str, Any]:
     from .pipeline import dump_config, load_config
 
-    rel = load_release(release_dir)
-    ws = Workspace(workspace)
     ws.clean_temporaries()
     if rel.config_text:
         atomic_write_text(ws.config_path, rel.config_text)
@@ -217,7 +276,9 @@ def rehydrate(release_dir: str | Path, workspace: str | Path, jobs: int = 1, pro
     write_manifest(ws.manifest_path, sources)
     shard.STAGE.check(cfg)
     ctx = StageContext(ws, cfg)
-    for stage in (download.STAGE, probe.STAGE, VERIFY, rectify.STAGE, RESTORE_FILTER, RESTORE_ODOMETRY, shard.STAGE):
+    rectify_stage = replace(rectify.STAGE, args=_rectify_args)
+    shard_stage = replace(shard.STAGE, args=_shard_args)
+    for stage in (download.STAGE, probe.STAGE, VERIFY, rectify_stage, RESTORE_FILTER, RESTORE_ODOMETRY, shard_stage):
         with Ledger(ws.ledger_path) as led:
             ok = {e.video_id for e in led.entries("verify") if e.status == DONE}
         todo = sources if stage in (download.STAGE, probe.STAGE, VERIFY) else [s for s in sources if s.video_id in ok]
@@ -227,6 +288,10 @@ def rehydrate(release_dir: str | Path, workspace: str | Path, jobs: int = 1, pro
         for item, reason in summary.failures:
             echo(f"  failed {item}: {reason}")
     report = {"release": str(Path(release_dir).resolve()), "videos": _report(ws, sources)}
+    for v in report["videos"].values():
+        for c, cs in v["clips"].items():
+            if cs["status"] == "differs":
+                echo(f"  differs {c}: {cs['reason']}")
     atomic_write_json(ws.rehydrate_report_path, report)
     return report
 

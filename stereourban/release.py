@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -107,3 +108,81 @@ def apply_labels(rows: list[dict[str, Any]], released: list[dict[str, Any]], whe
         differ += any(not _same(row[c], rel[c]) for c in cols)
         row.update({c: rel[c] for c in cols})
     return differ
+
+
+CLIP_FILE_RE = r"{clip}(\.[0-9]{{1,4}})?\.tum"
+
+
+def check_names(rel: "Release") -> None:
+    """Every id and file name the release would make rehydrate write, checked against the
+    manifest's rules before anything is written; ReleaseError listing each problem."""
+    from .manifest import VIDEO_ID_RE
+
+    problems: list[str] = []
+    videos = set()
+    for s in rel.table("sources"):
+        vid = str(s.get("video_id", ""))
+        if not VIDEO_ID_RE.match(vid):
+            problems.append(f"sources.parquet: video_id {vid!r} is not 1-64 letters, digits, '-' or '_'")
+            continue
+        try:
+            row = json.loads(s.get("manifest_json") or "{}") or {}
+        except json.JSONDecodeError:
+            row = {"video_id": "(manifest_json does not parse)"}
+        if row and row.get("video_id") != vid:
+            problems.append(f"sources.parquet: video {vid!r} carries a manifest row for {row.get('video_id')!r}")
+        videos.add(vid)
+    clips = set()
+    for c in rel.table("clips"):
+        cid, vid = str(c.get("clip_id", "")), str(c.get("video_id", ""))
+        if vid not in videos:
+            problems.append(f"clips.parquet: clip {cid!r} belongs to {vid!r}, which sources.parquet does not list")
+        elif not re.fullmatch(re.escape(vid) + r"-c[0-9]{3}", cid):
+            problems.append(f"clips.parquet: clip id {cid!r} is not {vid}-cNNN")
+        else:
+            clips.add(cid)
+    for table in ("frames", "poses", "quality", "windows"):
+        bad = sorted({str(r.get("clip_id")) for r in rel.table(table)} - clips)
+        if bad:
+            problems.append(f"{table}.parquet: rows for clips no valid clip row names: {bad[:5]}")
+    names = {(str(r.get("clip_id")), str(r.get("file"))) for r in rel.table("poses")}
+    for cid, name in sorted(names):
+        if not re.fullmatch(CLIP_FILE_RE.format(clip=re.escape(cid)), name):
+            problems.append(f"poses.parquet: trajectory file {name!r} of {cid} is not {cid}.tum or {cid}.K.tum")
+    bad_rows = sorted({str(r.get("clip_id")) for r in rel.rows()} - clips)
+    if bad_rows:
+        problems.append(f"rows/: label rows for clips no valid clip row names: {bad_rows[:5]}")
+    if problems:
+        raise ReleaseError(f"{rel.root}: {len(problems)} problem(s), nothing written:\n  " + "\n  ".join(problems))
+
+
+def fingerprint(gray) -> str:
+    """A 64-bit difference hash of an image (hex): survives re-encoding, not another picture."""
+    import cv2
+
+    small = cv2.resize(gray, (9, 8), interpolation=cv2.INTER_AREA).astype(int)
+    bits = (small[:, 1:] > small[:, :-1]).ravel()
+    return f"{int(''.join('1' if b else '0' for b in bits), 2):016x}"
+
+
+def hamming(a: str, b: str) -> int:
+    return bin(int(a, 16) ^ int(b, 16)).count("1")
+
+
+def source_fingerprints(media: Path, duration_s: float, count: int = 3) -> dict[str, str]:
+    """{time in seconds: fingerprint} of ``count`` frames spread over a source video (the whole
+    frame, both eyes, in grey): what rehydrate's ``verify`` compares a re-downloaded source with."""
+    import av
+    import cv2
+
+    from .video.probe import decode_at
+
+    out = {}
+    with av.open(str(media)) as c:
+        vs = c.streams.video[0]
+        for k in range(count):
+            t = round(duration_s * (k + 1) / (count + 1), 3)
+            img = decode_at(c, vs, t, 1.0)
+            if img is not None:
+                out[f"{t:.3f}"] = fingerprint(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY))
+    return out

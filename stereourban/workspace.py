@@ -12,19 +12,25 @@ Layout (all names from ``video_id`` / ``clip_id``)::
     W/samples/<clip_id>.parquet   one clip's rows (shard), packed into
     W/shards/*.parquet            the training samples
     W/logs/<stage>/<item>.log     tracebacks of failed items
+    W/.lock                       who holds the workspace now (pid, start time, command)
 
 A file either exists complete or not at all: writers go to a temporary name in the same
 folder and ``os.replace`` it into place, so a killed run never leaves a file a re-run trusts.
+One command at a time works on a workspace (``Workspace.lock``): an advisory lock the kernel
+drops when its process ends, so a killed run's lock is simply taken over.
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import json
 import os
 import shutil
+import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -149,6 +155,13 @@ class ClipFiles:
         return Path(clip_dir) / ClipFiles.SCORES / f"{scorer}.json"
 
 
+class WorkspaceBusy(RuntimeError):
+    """Another process holds the workspace; the message names it."""
+
+
+_HELD: dict[str, list] = {}  # workspace root -> [fd, depth]: the lock is re-entrant within a process
+
+
 class Workspace:
     """Every path of one workspace: stages ask for ``ws.trajectory(clip)``, ``ws.filter_result(clip)``,
     never spell a name. Creating it makes the root folder, nothing else."""
@@ -156,6 +169,47 @@ class Workspace:
     def __init__(self, root: str | Path):
         self.root = Path(root).expanduser().resolve()
         self.root.mkdir(parents=True, exist_ok=True)
+
+    @property
+    def lock_path(self) -> Path:
+        return self.root / ".lock"
+
+    @contextlib.contextmanager
+    def lock(self, command: str = "") -> Iterator[None]:
+        """Hold the workspace for this process; WorkspaceBusy at once if another process holds it."""
+        key = str(self.root)
+        if key in _HELD:
+            _HELD[key][1] += 1
+            try:
+                yield
+            finally:
+                _HELD[key][1] -= 1
+            return
+        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 4096, 0).decode("utf-8", "replace")
+            os.close(fd)
+            try:
+                h = json.loads(holder)
+                who = f"pid {h['pid']} since {h['started']} ({h['command']})"
+            except (ValueError, KeyError, TypeError):
+                who = "another process"
+            raise WorkspaceBusy(f"{self.root} is in use by {who}: wait for it to finish or stop it, or use "
+                                "another --workspace") from None
+        info = {"pid": os.getpid(), "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+                "command": command or " ".join(sys.argv[:3])}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(info).encode(), 0)
+        _HELD[key] = [fd, 1]
+        try:
+            yield
+        finally:
+            del _HELD[key]
+            os.ftruncate(fd, 0)
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
 
     def relative(self, path: Path) -> str:
         return Path(path).resolve().relative_to(self.root).as_posix()

@@ -125,3 +125,39 @@ def test_redoing_an_item_invalidates_its_later_stages(tmp_path):
     with Ledger(c.workspace.ledger_path) as led:
         assert led.status("probe", "v0") == "pending" and led.status("rectify", "v0-c000") == "pending"
         assert led.status("probe", "v1") == "done"  # other videos keep theirs
+
+
+def test_a_second_command_on_a_busy_workspace_is_refused_and_a_killed_holder_is_taken_over(tmp_path):
+    import os
+    import signal
+
+    import pytest
+    from typer.testing import CliRunner
+
+    from stereourban.cli import app
+    from stereourban.workspace import WorkspaceBusy
+
+    ws = tmp_path / "ws"
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import time
+        from stereourban.workspace import Workspace
+        with Workspace({str(ws)!r}).lock("stereourban run"):
+            print("held", flush=True)
+            time.sleep(60)
+        """)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        manifest = tmp_path / "m.csv"
+        manifest.write_text("video_id,url\nv,/nowhere.mp4\n")
+        res = CliRunner().invoke(app, ["probe", "--manifest", str(manifest), "--workspace", str(ws)])
+        assert res.exit_code == 2 and f"is in use by pid {holder.pid} since " in res.output, res.output
+        assert "(stereourban run)" in res.output
+        assert not (ws / "config.toml").exists()  # refused before it wrote anything
+        with pytest.raises(WorkspaceBusy):
+            with Workspace(ws).lock("library"):
+                pass
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)  # a killed run: its lock goes with its process
+        holder.wait()
+    with Workspace(ws).lock("after"):
+        assert '"command": "after"' in (ws / ".lock").read_text()

@@ -109,7 +109,7 @@ def test_corrupt_truncated_and_unknown_meshes_are_refused_with_the_reason():
     rest = b"lz4 " + body
     with pytest.raises(M.MeshError, match="encoding b'lz4 ' is not supported"):
         M.parse_mshp(b"\0\0\0\0" + struct.pack(">I", zlib.crc32(rest)) + rest)
-    with pytest.raises(M.MeshError, match="holds 0 mesh boxes"):
+    with pytest.raises(M.MeshError, match="holds no mesh box"):
         M.parse_mshp(mshp(struct.pack(">I4s", 12, b"free") + b"\0" * 4))
 
 
@@ -126,7 +126,7 @@ def test_our_encoder_round_trips_and_describes_its_meshes():
 
 def test_an_equirect_lattice_mesh_maps_like_the_equirect_eye():
     W = 960
-    m = M.equirect_lattice(180.0, 180.0, 1.0)
+    m = M.equirect_lattice(180.0, 180.0)
     eye, rect = MeshEye.from_mesh(m.xyz, m.uv, m.triangles(), W, W)
     assert rect == (0, 0, W, W)
     pin = Pinhole.from_hfov(640, 480, 90.0)
@@ -141,7 +141,7 @@ def test_an_equirect_lattice_mesh_maps_like_the_equirect_eye():
 
 def test_a_fisheye_mesh_maps_like_the_fisheye_eye_and_the_pose_turns_it():
     W = 960
-    m = M.fisheye_mesh(190.0, 1.0, W, W)
+    m = M.fisheye_mesh(190.0, width=W, height=W)
     eye, _ = MeshEye.from_mesh(m.xyz, m.uv, m.triangles(), W, W)
     pin = Pinhole.from_hfov(640, 480, 100.0)
     a = source_coords(eye, pin, np.eye(3))

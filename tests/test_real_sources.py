@@ -16,6 +16,7 @@ from stereourban.manifest import Source
 from stereourban.odometry.evaluate import evaluate_tum
 from stereourban.pipeline import GRAPH, PipelineConfig
 from stereourban.stages.rectify import RectifyConfig, plan_clips, rectify_clip
+from stereourban.synth import webm as webmmux
 from stereourban.synth.encode import reencode
 from stereourban.video import matroska, mesh, spherical
 from stereourban.video.probe import Refused, probe
@@ -69,11 +70,11 @@ def test_corrupt_and_unsupported_projections_are_refused_by_name(render, tmp_pat
     with pytest.raises(Refused, match="mesh projection: mshp CRC mismatch"):
         probe(bad, **SMALL)
     webm = tmp_path / "cube.webm"
-    reencode(render("rs-equi"), webm, "webm", "vp9", "sbs", matroska.projection_element(2, b"\0" * 12))
+    reencode(render("rs-equi"), webm, "webm", "vp9", "sbs", webmmux.projection_element(2, b"\0" * 12))
     with pytest.raises(Refused, match="cubemap projection not supported"):
         probe(webm, **SMALL)
     flat = tmp_path / "flat.webm"
-    reencode(render("rs-equi"), flat, "webm", "vp9", "sbs", matroska.projection_element(0))
+    reencode(render("rs-equi"), flat, "webm", "vp9", "sbs", webmmux.projection_element(0))
     with pytest.raises(Refused, match="a flat 3D video"):
         probe(flat, **SMALL)
 
@@ -105,7 +106,7 @@ def test_an_equirect_lattice_mesh_rectifies_like_its_equi_twin(render, tmp_path)
     shutil.copyfile(plain, equi)
     shutil.copyfile(plain, lattice)
     spherical.inject(equi, "sbs", (0.0, 0.0, 0.25, 0.25))
-    spherical.inject(lattice, "sbs", None, mesh.encode_mshp([mesh.equirect_lattice(180.0, 180.0, 1.0)]))
+    spherical.inject(lattice, "sbs", None, mesh.encode_mshp([mesh.equirect_lattice(180.0, 180.0)]))
     # lossless output: what is compared is the remap itself, not x264's noise
     cfg = RectifyConfig(width=320, height=240, estimate_misalignment=False, max_residual_dy_px=10.0, codec="ffvhuff")
     frames = []
@@ -155,11 +156,23 @@ def fisheye_walk(render, tmp_path_factory):
     d = tmp_path_factory.mktemp("fish")
     tagged = d / "tagged.mp4"
     shutil.copyfile(plain, tagged)
-    payload = mesh.encode_mshp([mesh.fisheye_mesh(190.0, 1.0, 960, 960)])
+    payload = mesh.encode_mshp([mesh.fisheye_mesh(190.0, width=960, height=960)])
     spherical.inject(tagged, "sbs", None, payload)
     webm = d / "walk.webm"
-    reencode(plain, webm, "webm", "vp9", "sbs", matroska.projection_element(3, payload), crf=20, gop=10)
+    reencode(plain, webm, "webm", "vp9", "sbs", webmmux.projection_element(3, payload), crf=20, gop=10)
+    _pad_segment(webm, 17 << 20)  # a real stream's size: its Segment is past 16 MiB
     return plain, tagged, webm, d
+
+
+def _pad_segment(path, extra: int) -> None:
+    """Grow a WebM's Segment by a Void element of ``extra`` bytes at its end (what muxers reserve)."""
+    data = bytearray(path.read_bytes())
+    at = data.find(bytes.fromhex("18538067"))
+    assert data[at + 4] == 0x01  # write_webm's 8-byte Segment size
+    size = int.from_bytes(data[at + 5:at + 12], "big")
+    void = bytes([0xEC, 0x01]) + (extra - 9).to_bytes(7, "big") + bytes(extra - 9)
+    data[at + 5:at + 12] = (size + len(void)).to_bytes(7, "big")
+    path.write_bytes(bytes(data) + void)
 
 
 @pytest.mark.parametrize("kind", ["untagged", "mesh", "webm"])
@@ -167,6 +180,7 @@ def test_a_fisheye_walk_runs_through_every_stage_with_metric_labels(fisheye_walk
     plain, tagged, webm, d = fisheye_walk
     src = {"untagged": Source("f", str(plain), projection="fisheye", fov_deg=190.0),
            "mesh": Source("f", str(tagged)), "webm": Source("f", str(webm))}[kind]
+    assert kind != "webm" or webm.stat().st_size > 16 << 20
     ctx, led = _pipeline(d / kind, [src])
     assert led[("probe", "f")].figures["projection"] == ("fisheye" if kind == "untagged" else "mesh:fisheye")
     assert led[("odometry", "f-c000")].status == "done", led[("odometry", "f-c000")].reason

@@ -76,15 +76,37 @@ def test_the_release_holds_everything_but_pixels_and_is_small(built):
     print(f"release: {per_clip / 1e3:.1f} kB per 6 s clip")
 
 
-def test_rehydrate_through_yt_dlp_gives_byte_identical_labels(built, tmp_path):
+def _resign(rel: Path) -> None:
+    """Sign a changed release again (what a hostile or careless publisher would ship)."""
+    meta = json.loads((rel / "release.json").read_text())
+    meta["files"] = {n: {"bytes": (rel / n).stat().st_size, "sha256": file_sha256(rel / n)} for n in meta["files"]}
+    (rel / "release.json").write_text(json.dumps(meta, indent=2))
+
+
+def _edit_table(path: Path, column: str, row: int, value) -> None:
+    t = pq.read_table(path)
+    vals = t[column].to_pylist()
+    vals[row] = value
+    pq.write_table(t.set_column(t.schema.get_field_index(column), column, pa.array(vals, t[column].type)), path)
+
+
+def test_rehydrate_through_yt_dlp_gives_the_released_labels_and_counts_what_it_rebuilt_differently(built, tmp_path):
+    rel = tmp_path / "rel"  # one released label changed (and signed again): the rebuild must notice it
+    shutil.copytree(built["rel"], rel)
+    test_rows = rel / "rows" / "test-00000.parquet"
+    xy = pq.read_table(test_rows)["future_xy"].to_pylist()
+    _edit_table(test_rows, "future_xy", 0, [v + 0.5 for v in xy[0]])
+    _resign(rel)
     ws2 = Workspace(tmp_path / "ws2")
-    report = rehydrate(built["rel"], ws2.root, jobs=1, progress=False, echo=lambda m: None)
-    assert all(v["status"] == "done" for v in report["videos"].values()), report
-    clips = report["videos"]["walk"]["clips"]
-    assert clips["walk-c000"]["labels_recomputed_differently"] == 0  # the released poses reproduce the labels
-    a, b = _labels(built["ws"].shards_dir()), _labels(ws2.shards_dir())
-    assert _ipc(a) == _ipc(b)  # byte-identical label columns
-    rel_rows = pa.concat_tables([pq.read_table(f) for f in sorted((built["rel"] / "rows").glob("*.parquet"))])
+    msgs = []
+    report = rehydrate(rel, ws2.root, jobs=1, progress=False, echo=msgs.append)
+    videos = report["videos"]
+    assert videos["walk"]["status"] == "done" and videos["walk2"]["status"] == "differs", videos
+    counts = {c: r["labels_recomputed_differently"] for v in videos.values() for c, r in v["clips"].items()}
+    assert counts == {"walk-c000": 0, "walk2-c000": 1}  # the released poses reproduce every other label
+    assert any(m.startswith("  differs walk2-c000: 1 of ") for m in msgs)
+    a = _labels(ws2.shards_dir())
+    rel_rows = pa.concat_tables([pq.read_table(f) for f in sorted((rel / "rows").glob("*.parquet"))])
     assert _ipc(rel_rows.sort_by([("clip_id", "ascending"), ("timestamp_s", "ascending")]).select(a.column_names)) == _ipc(a)
     for tum in built["ws"].trajectories("walk-c000"):  # trajectories restored byte for byte
         assert (ws2.odometry_dir() / tum.name).read_bytes() == tum.read_bytes()
@@ -98,8 +120,9 @@ def test_rehydrate_through_yt_dlp_gives_byte_identical_labels(built, tmp_path):
     assert dl["url"].startswith("http://127.0.0.1")  # fetched again, through yt-dlp
 
 
-def _resized(src: Path, dst: Path, scale: float) -> None:
-    """``src`` re-encoded at another resolution, with its spherical metadata (a changed upload)."""
+def _reencoded(src: Path, dst: Path, change) -> None:
+    """``src`` re-encoded with ``change`` applied to every frame, with its spherical metadata
+    (a changed upload)."""
     import av
 
     info = spherical.read(src)
@@ -107,7 +130,7 @@ def _resized(src: Path, dst: Path, scale: float) -> None:
         s = c.streams.video[0]
         w = None
         for f in c.decode(s):
-            img = cv2.resize(f.to_ndarray(format="rgb24"), None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+            img = np.ascontiguousarray(change(f.to_ndarray(format="rgb24")))
             w = w or SourceWriter(dst, img.shape[1], img.shape[0], float(s.average_rate))
             w.write(img)
     w.close(info.stereo)
@@ -119,7 +142,8 @@ def test_a_changed_or_vanished_source_is_reported_and_the_others_are_rebuilt(bui
     keep = tmp_path / "walk.orig.mp4"
     shutil.move(www / "walk.mp4", keep)
     try:
-        _resized(keep, www / "walk.mp4", 0.75)
+        _reencoded(keep, www / "walk.mp4", lambda img: cv2.resize(img, None, fx=0.75, fy=0.75,
+                                                                  interpolation=cv2.INTER_AREA))
         res = CliRunner().invoke(app, ["rehydrate", "--annotations", str(built["rel"]), "--workspace",
                                        str(tmp_path / "changed"), "--quiet"])
         assert res.exit_code == 1, res.output
@@ -138,6 +162,41 @@ def test_a_changed_or_vanished_source_is_reported_and_the_others_are_rebuilt(bui
         shutil.move(keep, www / "walk.mp4")
 
 
+def test_a_same_size_source_with_other_pictures_is_caught_by_the_frame_fingerprints(built, tmp_path):
+    www = built["www"]
+    keep = tmp_path / "walk.orig.mp4"
+    shutil.move(www / "walk.mp4", keep)
+    try:
+        _reencoded(keep, www / "walk.mp4", lambda img: img[::-1])  # upside down: the same size, other pictures
+        rep = rehydrate(built["rel"], tmp_path / "flipped", progress=False, echo=lambda m: None)["videos"]
+    finally:
+        (www / "walk.mp4").unlink(missing_ok=True)
+        shutil.move(keep, www / "walk.mp4")
+    assert rep["walk"]["stage"] == "verify" and "the pictures differ (the frame at 1.500 s: " in rep["walk"]["reason"], rep
+    assert rep["walk2"]["status"] == "done"
+
+
+def test_a_hostile_release_writes_nothing_and_names_every_problem(built, tmp_path):
+    rel = tmp_path / "rel"
+    shutil.copytree(built["rel"], rel)
+    _edit_table(rel / "poses.parquet", "file", 0, "../../escaped.tum")
+    n = pq.read_table(rel / "poses.parquet").num_rows
+    _edit_table(rel / "poses.parquet", "file", n - 1, str(tmp_path / "absolute.tum"))
+    _edit_table(rel / "clips.parquet", "clip_id", 0, "walk-c000/../../x")
+    _edit_table(rel / "sources.parquet", "video_id", 1, "../walk2")
+    _resign(rel)
+    with pytest.raises(ReleaseError) as e:
+        rehydrate(rel, tmp_path / "inside" / "ws", progress=False, echo=lambda m: None)
+    msg = str(e.value)
+    assert "nothing written" in msg
+    for said in ("video_id '../walk2' is not 1-64 letters", "clip id 'walk-c000/../../x' is not walk-cNNN",
+                 "clip 'walk2-c000' belongs to 'walk2', which sources.parquet does not list",
+                 "trajectory file '../../escaped.tum'", "absolute.tum"):
+        assert said in msg or said.replace("'", '"') in msg, (said, msg)
+    assert not (tmp_path / "inside").exists() and not list(tmp_path.rglob("escaped.tum"))
+    assert not (tmp_path / "absolute.tum").exists()
+
+
 def test_a_damaged_release_is_refused_before_anything_is_written(built, tmp_path):
     rel = tmp_path / "rel"
     shutil.copytree(built["rel"], rel)
@@ -151,6 +210,47 @@ def test_a_damaged_release_is_refused_before_anything_is_written(built, tmp_path
     (rel / "rows" / "test-00000.parquet").unlink()
     res = CliRunner().invoke(app, ["rehydrate", "--annotations", str(rel), "--workspace", str(tmp_path / "ws")])
     assert res.exit_code == 2 and "test-00000.parquet: missing" in res.output
+
+
+def test_a_black_span_and_blurred_frames_go_through_every_export_format(built, tmp_path):
+    import av
+
+    from stereourban.clips import RectifiedClip
+    from stereourban.executor import run_stage
+    from stereourban.export.camera_formats import export
+    from stereourban.stages import odometry, shard
+    from stereourban.stages.base import StageContext
+    from stereourban.stages.rectify import RectifyConfig, clip_writer
+
+    shutil.copytree(built["ws"].root, tmp_path / "ws")
+    ws = Workspace(tmp_path / "ws")
+    clip = RectifiedClip(ws.clip_dir("walk-c000"))
+    frames = [f.to_ndarray(format="rgb24") for f in av.open(str(clip.video)).decode(video=0)]
+    for i in range(50, 55):
+        frames[i] = np.zeros_like(frames[i])  # the lens covered for half a second
+    for i in (20, 21):
+        frames[i] = cv2.GaussianBlur(frames[i], (0, 0), 6.0)  # two frames too blurred to track
+    tmp = clip.root / "damaged"
+    tmp.mkdir()
+    with clip_writer(tmp, RectifyConfig(), frames[0].shape[1], frames[0].shape[0]) as w:
+        for f in frames:
+            w.write(f)
+    shutil.move(RectifiedClip(tmp).video, clip.video)
+    tmp.rmdir()
+    ctx = StageContext(ws, built["ctx"].config, force=True)
+    for st in (odometry.STAGE, shard.STAGE):
+        assert run_stage(st, _sources(built["srv"].url), ctx, progress=False).failed == 0
+    events = (ws.odometry_dir() / "walk-c000.quality.csv").read_text()
+    assert "black frame at" in events and "blurred" in events
+    rel = tmp_path / "rel"
+    export_annotations(ws, rel)
+    q = pq.read_table(rel / "quality.parquet")
+    assert q.schema.field("event").type == pa.string()
+    ev = [e for e in q["event"].to_pylist() if e]
+    assert any(e.startswith("black frame at") for e in ev) and any(e.startswith("blurred") for e in ev)
+    assert export_lerobot(ws, tmp_path / "lerobot")["total_episodes"] >= 2
+    for fmt in ("kitti", "opencv", "ros"):
+        assert export(ws, fmt, tmp_path / fmt), fmt
 
 
 def test_exports_of_a_workspace_without_shards_say_what_to_run(tmp_path):

@@ -13,6 +13,8 @@ every user rebuilds the pixels (``stereourban rehydrate``). The release folder:
 - ``poses.parquet``: every trajectory line (``file`` names the TUM file: ``<clip>.tum`` or
   ``<clip>.k.tum``), the numbers exactly as the TUM file holds them.
 - ``quality.parquet``: the odometry's per-frame quality (inliers, reprojection error, events).
+- ``sources.parquet``'s ``fingerprints_json``: a 64-bit difference hash of three frames of each
+  source (at 1/4, 1/2 and 3/4 of its duration); rehydrate checks a re-downloaded source against them.
 - ``windows.parquet``: the filter's windows with their scores and keep / drop reasons.
 - ``rows/<split>-00000.parquet``: the shards' rows without images, depth or tracks
   (``LABEL_COLUMNS``).
@@ -39,7 +41,7 @@ from ..dataset.schema import BY_NAME
 from ..dataset.shards import SPLITS, read_dataset, shard_files
 from ..geometry.poses import TUM_COLUMNS, read_tum_rows
 from ..ledger import DONE, Ledger
-from ..release import LABEL_COLUMNS, RELEASE, RELEASE_VERSION, TABLES
+from ..release import LABEL_COLUMNS, RELEASE, RELEASE_VERSION, TABLES, source_fingerprints
 from ..workspace import Workspace, atomic_dir, file_sha256, read_json
 from .camera_formats import ExportError
 
@@ -79,6 +81,8 @@ def _source_row(ws: Workspace, video_id: str, split: str) -> dict[str, Any]:
         "width": int(probe["width"]), "height": int(probe["height"]), "fps": float(probe["fps"]),
         "duration_s": float(probe["duration_s"]), "bytes": media.stat().st_size, "sha256": file_sha256(media),
         "manifest_json": json.dumps(manifest, sort_keys=True), "probe_json": json.dumps(probe, sort_keys=True),
+        # what a few frames look like: rehydrate's check that a same-size source is the same video
+        "fingerprints_json": json.dumps(source_fingerprints(media, float(probe["duration_s"])), sort_keys=True),
     }
 
 
@@ -106,6 +110,18 @@ def _clip_row(ws: Workspace, clip_id: str, video_id: str, odo: dict[str, Any]) -
         "scale_sigma_pct": float("nan") if rig.get("scale_sigma_pct") is None else float(rig["scale_sigma_pct"]),
         "rig_json": json.dumps(rig, sort_keys=True),
     }
+
+
+def _quality_records(frames: list[pd.DataFrame]) -> list[dict[str, Any]]:
+    """The clips' quality CSVs as one table's records: a column that holds text in any clip (the
+    ``event`` column: black spans, blurred frames) is text in all, empty where nothing happened."""
+    if not frames:
+        return []
+    q = pd.concat(frames, ignore_index=True)
+    for col in q.columns:
+        if q[col].dtype == object or col == "event":
+            q[col] = q[col].astype(object).where(q[col].notna(), "").astype(str)
+    return q.to_dict("records")
 
 
 def _windows(clip_id: str, decision: dict[str, Any]) -> list[dict[str, Any]]:
@@ -142,6 +158,7 @@ def export_annotations(ws: Workspace, out: Path, progress: bool = False) -> dict
     from tqdm import tqdm
 
     tables: dict[str, list[dict[str, Any]]] = {t: [] for t in TABLES}
+    quality: list[pd.DataFrame] = []
     for v in tqdm(videos, desc="sources (sha256)", disable=not progress):
         tables["sources"].append(_source_row(ws, v, split_of.get(v, "")))
     for c in clips:
@@ -158,7 +175,8 @@ def export_annotations(ws: Workspace, out: Path, progress: bool = False) -> dict
         if qp.is_file():
             q = pd.read_csv(qp)
             q.insert(0, "clip_id", c)
-            tables["quality"] += q.to_dict("records")
+            quality.append(q)
+    tables["quality"] = _quality_records(quality)
     tracked = {p["clip_id"] for p in tables["poses"]}
     missing = [c for c in clips if c not in tracked]
     if missing:

@@ -19,6 +19,7 @@ import math
 import numpy as np
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0])  # OpenGL (x right, y up, -z forward) <-> OpenCV axes
+MAX_BUCKET_ENTRIES = 20_000_000  # (cell, triangle) pairs of a lookup grid: 160 MB of indices
 
 
 def _buckets(lo: np.ndarray, hi: np.ndarray, cell: float, origin: np.ndarray, shape: tuple[int, ...]):
@@ -28,6 +29,9 @@ def _buckets(lo: np.ndarray, hi: np.ndarray, cell: float, origin: np.ndarray, sh
     b = np.clip(np.floor((hi - origin) / cell).astype(np.int64), 0, np.array(shape) - 1)
     span = b - a + 1
     counts = np.prod(span, axis=1)
+    if counts.sum() > MAX_BUCKET_ENTRIES:
+        raise ValueError(f"mesh triangles too large for their grid ({int(counts.sum())} cell entries, at most "
+                         f"{MAX_BUCKET_ENTRIES}): a mesh mixing tiny and huge triangles")
     tri = np.repeat(np.arange(len(lo)), counts)
     first = np.repeat(np.cumsum(counts) - counts, counts)
     k = np.arange(counts.sum()) - first  # the k-th cell of its triangle's box
@@ -129,8 +133,8 @@ class MeshEye:
                 q = np.cross(s, e1)
                 v = np.einsum("ij,ij->i", dd, q) * inv
                 depth = np.einsum("ij,ij->i", e2, q) * inv
-            eps = 1e-9
-            ok = (np.abs(det) > 1e-15) & (u >= -eps) & (v >= -eps) & (u + v <= 1 + eps) & (depth > 0)
+                eps = 1e-9
+                ok = (np.abs(det) > 1e-15) & (u >= -eps) & (v >= -eps) & (u + v <= 1 + eps) & (depth > 0)
             tri[sel[ok]], b1[sel[ok]], b2[sel[ok]] = t[ok], u[ok], v[ok]
         return tri, b1, b2
 

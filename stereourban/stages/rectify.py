@@ -3,7 +3,7 @@
 Per clip (default 60 s, within the manifest's start_s/end_s):
 
 A rehydrated workspace (``stereourban rehydrate``) takes its clips (spans, sampled frames) and
-each clip's lens rotation from the release (``W/release/clips/``) instead of planning and fitting them.
+each clip's lens rotation from the release (rehydrate passes them) instead of planning and fitting them.
 
 1. Misalignment: decode a few of the clip's keyframes, each alone (cheap: no full decode),
    match the eyes by sub-pixel Lucas-Kanade, fit the right lens's rotation to the epipolar
@@ -305,10 +305,11 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     ws, cfg = ctx.workspace, ctx.config.rectify
     src = Source.from_row(task.args["source"])
     probe = read_json(ws.probe_path(src.video_id))
-    released = {p.stem: read_json(p) for p in ws.released_clips(src.video_id)}  # a rehydrated workspace
+    # rehydrate passes the release's clip records: cut those clips, with their lens rotation
+    released = {Path(p).stem: read_json(Path(p)) for p in task.args.get("released", [])}
     if released:
         plans = [ClipPlan(c, r["start_s"], r["end_s"], r["frame_index"]) for c, r in released.items()]
-        notes = [f"{len(plans)} clip(s) as the release in {ws.release_dir()} has them"]
+        notes = [f"{len(plans)} clip(s) as the release has them"]
     else:
         plans, notes = plan_clips(src.video_id, probe["duration_s"], probe["fps"], cfg.clip_s, cfg.min_clip_s,
                                   cfg.rate_hz, src.start_s, src.end_s)

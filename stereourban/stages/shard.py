@@ -19,6 +19,7 @@ import hashlib
 import json
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import pyarrow.parquet as pq
 
@@ -94,8 +95,8 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     except RowsError as e:
         raise ItemFailed(str(e)) from None
     relabelled = None
-    released = ws.released_rows(task.item)
-    if released.is_file():  # a rehydrated clip: the labels are the release's, byte for byte
+    released = Path(task.args.get("released_rows") or "")
+    if task.args.get("released_rows"):  # rehydrate: the labels are the release's, byte for byte
         try:
             relabelled = apply_labels(rows, pq.read_table(released).to_pylist(), str(released))
         except ReleaseError as e:

@@ -92,7 +92,7 @@ class SourceWriter:
         if self.writer is not None:
             self.writer.close()
             return
-        from ..video.matroska import write_webm
+        from .webm import write_webm
 
         self._take(self.ctx.encode(None))
         self.packets.sort(key=lambda p: p[0])

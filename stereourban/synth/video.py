@@ -377,13 +377,23 @@ def _metadata(cfg: SynthConfig) -> tuple[bytes, tuple | None]:
     if cfg.meta == "equi":
         return b"", (0.0, 0.0, 0.25, 0.25)  # each eye: 180 x 180 degrees
     if cfg.projection == "fisheye":
-        return mesh.encode_mshp([mesh.fisheye_mesh(cfg.fov_deg, 1.0, cfg.eye_width, cfg.eye_height)]), None
-    return mesh.encode_mshp([mesh.equirect_lattice(180.0, 180.0, 1.0)]), None
+        return mesh.encode_mshp([mesh.fisheye_mesh(cfg.fov_deg, width=cfg.eye_width, height=cfg.eye_height)]), None
+    return mesh.encode_mshp([mesh.equirect_lattice(180.0, 180.0)]), None
+
+
+def _projection_element(mshp: bytes, bounds: tuple | None) -> bytes:
+    """The WebM track's Projection element for the file's mesh or equi bounds (empty: none)."""
+    from ..video import spherical
+    from .webm import projection_element
+
+    if mshp:
+        return projection_element(3, mshp)
+    return projection_element(1, spherical.equi_payload(bounds)) if bounds else b""
 
 
 def render_video(cfg: SynthConfig, out_dir: str | Path, name: str, jobs: int = 2, progress: bool = True) -> Path:
     """Render ``cfg`` to ``out_dir/name.mp4`` (or ``.webm``) with ground truth beside it; returns its path."""
-    from ..video import matroska, spherical
+    from ..video import spherical
     from ..workspace import atomic_path
     from .encode import SourceWriter
 
@@ -426,16 +436,13 @@ def render_video(cfg: SynthConfig, out_dir: str | Path, name: str, jobs: int = 2
             from .encode import reencode
 
             writer.close(None)
-            proj = (matroska.projection_element(3, mshp) if mshp else
-                    matroska.projection_element(1, spherical.equi_payload(bounds)) if bounds else b"")
+            proj = _projection_element(mshp, bounds)
             meta = cfg.meta != "none"
             reencode(master, tmp, cfg.container, cfg.stream_codec, stereo if meta else None, proj if meta else b"",
                      mshp, bounds, gop=gop, bitrate_kbps=cfg.stream_kbps, pix_fmt=cfg.pix_fmt, stream=True)
             master.unlink()
         elif cfg.container == "webm":
-            proj = (matroska.projection_element(3, mshp) if mshp else
-                    matroska.projection_element(1, spherical.equi_payload(bounds)) if bounds else b"")
-            writer.close(stereo if cfg.meta != "none" else None, proj)
+            writer.close(stereo if cfg.meta != "none" else None, _projection_element(mshp, bounds))
         else:
             writer.close(stereo)
             if cfg.meta != "none":

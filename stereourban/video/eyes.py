@@ -34,12 +34,14 @@ def eye_rects(layout: str, width: int, height: int) -> tuple[tuple[int, int, int
 def read_metadata(path: Path, container: str) -> dict[str, Any]:
     """{st3d, sv3d, bounds, pose, private, source} of ``path`` (None where absent). A malformed
     Matroska header raises ``matroska.MatroskaError``."""
-    meta: dict[str, Any] = {"st3d": None, "sv3d": None, "bounds": None, "pose": None, "private": b"", "source": "none"}
+    meta: dict[str, Any] = {"st3d": None, "sv3d": None, "bounds": None, "pose": None, "private": b"", "source": "none",
+                            "error": None, "conflict": None}
     if container.startswith("mov"):
         sph = spherical.read(path)
         if sph.stereo or sph.projection:
             meta.update(st3d=sph.stereo, sv3d=sph.projection, bounds=sph.bounds, pose=sph.yaw_pitch_roll,
-                        private=sph.private, source="mp4 boxes")
+                        private=sph.private, source=f"mp4 boxes ({sph.version.replace('v', 'V')})",
+                        error=sph.error, conflict=sph.conflict)
     elif "matroska" in container or "webm" in container:
         tp = matroska.read_projection(path)  # stereo "bt" (right eye on top) is refused by probe
         bounds = None
@@ -76,14 +78,24 @@ def mesh_eyes(payload: bytes, stereo: str, frame_w: int, frame_h: int) -> tuple[
     for k in (0, 1):
         m = meshes[k] if len(meshes) == 2 else meshes[0]
         uv = m.uv if len(meshes) == 2 else _adjusted_uv(m, stereo, k)
-        eyes.append(MeshEye.from_mesh(m.xyz, uv, m.triangles(), frame_w, frame_h))
+        try:
+            eye, rect = MeshEye.from_mesh(m.xyz, uv, m.triangles(), frame_w, frame_h)
+        except ValueError as e:
+            raise MeshError(str(e)) from None
+        if min(rect[2], rect[3]) < 2:
+            raise MeshError(f"the {('left', 'right')[k]} eye's mesh uses a {rect[2]}x{rect[3]} px rectangle of the frame")
+        eyes.append((eye, rect))
     return eyes, meshes
 
 
-def _posed(model, pose) -> Any:
+def _posed(model, pose, offset=None) -> Any:
+    """``model`` turned by the projection's pose and, inside it, by an off-centre crop's offset."""
+    R = np.eye(3)
     if pose and any(abs(v) > 1e-9 for v in pose):
-        return Posed(model, pose_rotation(*pose))
-    return model
+        R = pose_rotation(*pose)
+    if offset and any(abs(v) > 1e-9 for v in offset):
+        R = R @ pose_rotation(-offset[0], offset[1], 0.0)  # the pose's yaw turns left, the offset's right
+    return model if np.allclose(R, np.eye(3), atol=1e-12) else Posed(model, R)
 
 
 def eye_models(probe: dict[str, Any], media: Path) -> list[tuple[Any, tuple[int, int, int, int]]]:
@@ -103,5 +115,5 @@ def eye_models(probe: dict[str, Any], media: Path) -> list[tuple[Any, tuple[int,
             model = Fisheye(r[2], r[3], probe["fisheye_fov_deg"])
         else:
             model = Equirect(r[2], r[3], probe["eye_hfov_deg"], probe["eye_vfov_deg"])
-        out.append((_posed(model, pose), tuple(r)))
+        out.append((_posed(model, pose, probe.get("eye_offset_deg")), tuple(r)))
     return out

@@ -1,4 +1,4 @@
-"""Matroska / WebM: read a video track's ``StereoMode`` and ``Projection``, and write small WebM files.
+"""Matroska / WebM: read a video track's ``StereoMode`` and ``Projection`` from the file's header.
 
 FFmpeg reads a Matroska equirect ``Projection`` into side data but not a mesh, so the project
 reads the EBML itself: the EBML header, the ``Segment``, its ``Tracks`` and the first video
@@ -6,9 +6,13 @@ reads the EBML itself: the EBML header, the ``Segment``, its ``Tracks`` and the 
 3 top-bottom, 11 right-left, 15 stereo-custom) and ``Projection`` (``ProjectionType`` 0-3,
 ``ProjectionPrivate``: the bytes of the MP4 box after its size and fourcc, ``ProjectionPose*``).
 
-``write_webm`` muxes already-encoded VP9 packets with those elements (the synthetic source's
-WebM: FFmpeg's muxer cannot write a mesh), with a SeekHead and Cues so that players and FFmpeg
-seek as in any WebM.
+The file is walked, never loaded: level-1 elements are stepped over by their sizes (a few bytes
+read each), ``Tracks`` is found directly where it comes before the clusters, through the
+``SeekHead`` where it comes after them (FFmpeg and mkvmerge both accept that), and by walking
+on otherwise. Unknown-size Segments run to the end of the file; unknown-size Clusters (live
+streams) end at the first element that cannot be their child, as the specification says. So a
+10 GB file costs what its header costs, and no element can ask for more than ``MAX_READ``.
+The writer of the synthetic source's WebMs is ``synth/webm.py``.
 """
 
 from __future__ import annotations
@@ -24,10 +28,16 @@ VIDEO, PIXELWIDTH, PIXELHEIGHT, STEREOMODE = 0xE0, 0xB0, 0xBA, 0x53B8
 PROJECTION, PROJ_TYPE, PROJ_PRIVATE, PROJ_YAW, PROJ_PITCH, PROJ_ROLL = 0x7670, 0x7671, 0x7672, 0x7673, 0x7674, 0x7675
 CLUSTER, TIMESTAMP, SIMPLEBLOCK, CUES, CUEPOINT, CUETIME, CUETRACKPOS, CUETRACK, CUECLUSTERPOS = (
     0x1F43B675, 0xE7, 0xA3, 0x1C53BB6B, 0xBB, 0xB3, 0xB7, 0xF7, 0xF1)
-DOCTYPE = 0x4282
+DOCTYPE, VOID, CRC32 = 0x4282, 0xEC, 0xBF
+# what may sit inside a Cluster: Timestamp, SilentTracks, Position, PrevSize, SimpleBlock,
+# BlockGroup, EncryptedBlock, Void, CRC-32; any other id ends an unknown-size Cluster
+CLUSTER_CHILDREN = {TIMESTAMP, 0x5854, 0xA7, 0xAB, SIMPLEBLOCK, 0xA0, 0xAF, VOID, CRC32}
 
 STEREO_MODES = {0: "mono", 1: "sbs", 2: "bt", 3: "tb", 11: "rl", 15: "custom"}
 PROJECTION_TYPES = {0: "rectangular", 1: "equirect", 2: "cubemap", 3: "mesh"}
+MAX_READ = 16 << 20  # the most one header element (Tracks, SeekHead) may make us read
+MAX_STEPS = 200_000  # elements stepped over before giving up on finding Tracks
+UNKNOWN = -1
 
 
 class MatroskaError(ValueError):
@@ -59,18 +69,21 @@ def _vint(buf: bytes, off: int, keep_marker: bool) -> tuple[int, int]:
     return value, length
 
 
-UNKNOWN = -1
+def _head(buf: bytes, off: int) -> tuple[int, int, int]:
+    """(id, header length, data size or UNKNOWN) of the element at buf[off]."""
+    eid, n = _vint(buf, off, True)
+    size, m = _vint(buf, off + n, False)
+    return eid, n + m, UNKNOWN if size == (1 << (7 * m)) - 1 else size
 
 
 def elements(buf: bytes, off: int, end: int):
-    """Yield (id, data start, data size) of the elements in buf[off:end] (size -1: unknown)."""
+    """Yield (id, data start, data size) of the elements in buf[off:end]; an unknown size is
+    refused here (only Segments and Clusters may have one, and those are walked in the file)."""
     while off < end:
-        eid, n = _vint(buf, off, True)
-        size, m = _vint(buf, off + n, False)
-        start = off + n + m
-        if size == (1 << (7 * m)) - 1:
-            yield eid, start, UNKNOWN
-            return  # an unknown-size element runs to its parent's end
+        eid, hdr, size = _head(buf, off)
+        start = off + hdr
+        if size == UNKNOWN:
+            raise MatroskaError(f"element {eid:#x} at byte {off} has an unknown size where none is allowed")
         if start + size > end:
             raise MatroskaError(f"element {eid:#x} at byte {off} runs past its parent ({start + size} > {end})")
         yield eid, start, size
@@ -89,50 +102,115 @@ def _float(b: bytes) -> float:
     return 0.0
 
 
-def read_projection(path: str | Path, max_header: int = 16 << 20) -> TrackProjection:
+class _Reader:
+    """Bounded reads of an open file: element heads at any offset, bodies up to ``MAX_READ``."""
+
+    def __init__(self, f, size: int):
+        self.f, self.size, self.steps = f, size, 0
+
+    def head(self, off: int) -> tuple[int, int, int]:
+        """(id, data start, data size or UNKNOWN) of the element at ``off``."""
+        self.steps += 1
+        if self.steps > MAX_STEPS:
+            raise MatroskaError(f"no Tracks element within the first {MAX_STEPS} elements")
+        self.f.seek(off)
+        try:
+            eid, hdr, size = _head(self.f.read(12), 0)
+        except MatroskaError:
+            raise MatroskaError(f"no valid element header at byte {off} of {self.size}") from None
+        return eid, off + hdr, size
+
+    def body(self, start: int, size: int, what: str) -> bytes:
+        if size > MAX_READ:
+            raise MatroskaError(f"{what} at byte {start} claims {size} bytes (more than {MAX_READ} is never read)")
+        if start + size > self.size:
+            raise MatroskaError(f"{what} at byte {start} runs past the end of the file ({start + size} > {self.size})")
+        self.f.seek(start)
+        return self.f.read(size)
+
+
+def read_projection(path: str | Path) -> TrackProjection:
     """StereoMode and Projection of the first video track (the header is read, never the clusters)."""
+    path = Path(path)
     with open(path, "rb") as f:
-        buf = f.read(max_header)
-    try:
-        eid, start, size = next(elements(buf, 0, len(buf)))
-    except StopIteration:
-        raise MatroskaError("empty file") from None
-    if eid != EBML:
-        raise MatroskaError("not an EBML file")
-    doctype = next((buf[s:s + z].decode("ascii", "replace") for i, s, z in elements(buf, start, start + size)
-                    if i == DOCTYPE), "matroska")
-    off = start + size
-    for eid, s, z in elements(buf, off, len(buf)):
-        if eid != SEGMENT:
-            continue
-        seg_end = len(buf) if z == UNKNOWN else min(len(buf), s + z)
-        for eid2, s2, z2 in _level1(buf, s, seg_end):
-            if eid2 == TRACKS:
-                return _tracks(buf, s2, s2 + z2, doctype)
-            if eid2 == CLUSTER:
+        f.seek(0, 2)
+        r = _Reader(f, f.tell())
+        if r.size == 0:
+            raise MatroskaError("empty file")
+        eid, start, size = r.head(0)
+        if eid != EBML or size == UNKNOWN:
+            raise MatroskaError("not an EBML file (no EBML header at byte 0)")
+        header = r.body(start, size, "the EBML header")
+        doctype = next((header[s:s + z].decode("ascii", "replace") for i, s, z in elements(header, 0, len(header))
+                        if i == DOCTYPE), "matroska")
+        off = start + size
+        while off < r.size:
+            eid, start, size = r.head(off)
+            if eid == SEGMENT:
+                end = r.size if size == UNKNOWN else min(r.size, start + size)  # a cut file still has its header
+                return _tracks(r.body(*_find_tracks(r, start, end), "Tracks"), doctype)
+            if size == UNKNOWN:
                 break
-        break
-    raise MatroskaError("no Tracks element before the first cluster")
+            off = start + size
+        raise MatroskaError("no Segment element after the EBML header")
 
 
-def _level1(buf: bytes, off: int, end: int):
-    """Level-1 elements; stops quietly at the first one that does not fit in what was read."""
+def _find_tracks(r: _Reader, seg: int, end: int) -> tuple[int, int]:
+    """(data start, size) of the Segment's Tracks: walked to, or reached through the SeekHead."""
+    off = seg
     while off < end:
         try:
-            eid, n = _vint(buf, off, True)
-            size, m = _vint(buf, off + n, False)
-        except MatroskaError:
-            return
-        start = off + n + m
-        if size == (1 << (7 * m)) - 1 or start + size > end:
-            yield eid, start, max(0, min(end, len(buf)) - start)
-            return
-        yield eid, start, size
+            eid, start, size = r.head(off)
+        except MatroskaError as e:
+            if r.steps > MAX_STEPS:
+                raise
+            raise MatroskaError(f"no Tracks element before byte {off} ({e})") from None
+        if eid == TRACKS:
+            if size == UNKNOWN:
+                raise MatroskaError(f"Tracks at byte {off} has an unknown size")
+            return start, size
+        if eid == SEEKHEAD and size != UNKNOWN:
+            for pos in _seeks(r.body(start, size, "SeekHead"), TRACKS):
+                try:
+                    eid2, start2, size2 = r.head(seg + pos)
+                except MatroskaError:
+                    continue
+                if eid2 == TRACKS and size2 != UNKNOWN:
+                    return start2, size2
+        if size == UNKNOWN:
+            if eid != CLUSTER:
+                raise MatroskaError(f"element {eid:#x} at byte {off} has an unknown size (only a Cluster may)")
+            off = _cluster_end(r, start, end)
+        else:
+            off = start + size
+    raise MatroskaError("no Tracks element in the Segment")
+
+
+def _seeks(body: bytes, wanted: int) -> list[int]:
+    """Segment positions the SeekHead gives for element id ``wanted``."""
+    out = []
+    for eid, s, z in elements(body, 0, len(body)):
+        if eid == SEEK:
+            kids = {i: body[a:a + n] for i, a, n in elements(body, s, s + z)}
+            if _uint(kids.get(SEEKID, b"")) == wanted and SEEKPOS in kids:
+                out.append(_uint(kids[SEEKPOS]))
+    return out
+
+
+def _cluster_end(r: _Reader, off: int, end: int) -> int:
+    """Where an unknown-size Cluster starting its children at ``off`` ends."""
+    while off < end:
+        eid, start, size = r.head(off)
+        if eid not in CLUSTER_CHILDREN:
+            return off
+        if size == UNKNOWN:
+            raise MatroskaError(f"element {eid:#x} at byte {off} inside a Cluster has an unknown size")
         off = start + size
+    return end
 
 
-def _tracks(buf: bytes, off: int, end: int, doctype: str) -> TrackProjection:
-    for eid, s, z in elements(buf, off, end):
+def _tracks(buf: bytes, doctype: str) -> TrackProjection:
+    for eid, s, z in elements(buf, 0, len(buf)):
         if eid != TRACKENTRY:
             continue
         kids = {i: (a, n) for i, a, n in elements(buf, s, s + z)}
@@ -157,81 +235,3 @@ def _tracks(buf: bytes, off: int, end: int, doctype: str) -> TrackProjection:
                         ypr[j - PROJ_YAW] = _float(buf[b:b + m])
         return TrackProjection(stereo, projection, private, tuple(ypr), doctype)
     raise MatroskaError("no video track")
-
-
-# ---------------------------------------------------------------- writing
-def _size(n: int, width: int | None = None) -> bytes:
-    width = width or next(w for w in range(1, 9) if n < (1 << (7 * w)) - 1)
-    return ((1 << (7 * width)) | n).to_bytes(width, "big")
-
-
-def el(eid: int, data: bytes, size_width: int | None = None) -> bytes:
-    return eid.to_bytes((eid.bit_length() + 7) // 8, "big") + _size(len(data), size_width) + data
-
-
-def uint_el(eid: int, v: int, width: int | None = None) -> bytes:
-    width = width or max(1, (v.bit_length() + 7) // 8)
-    return el(eid, v.to_bytes(width, "big"))
-
-
-def float_el(eid: int, v: float) -> bytes:
-    return el(eid, struct.pack(">d", v))
-
-
-def projection_element(projection_type: int, private: bytes = b"", yaw_pitch_roll=(0.0, 0.0, 0.0)) -> bytes:
-    body = uint_el(PROJ_TYPE, projection_type) + (el(PROJ_PRIVATE, private) if private else b"")
-    body += b"".join(float_el(i, v) for i, v in zip((PROJ_YAW, PROJ_PITCH, PROJ_ROLL), yaw_pitch_roll) if v)
-    return el(PROJECTION, body)
-
-
-def write_webm(path: str | Path, packets: list[tuple[int, bool, bytes]], width: int, height: int, fps: float,
-               stereo_mode: int | None = None, projection: bytes = b"", codec_id: str = "V_VP9") -> None:
-    """A WebM of one video track from (pts in frames, keyframe, data) packets in decode order;
-    ``stereo_mode`` (Matroska's numbering) and ``projection`` (a ``projection_element``) go into
-    the track's Video element. A cluster starts at every keyframe; Cues list them."""
-    ms = 1000.0 / fps
-    header = el(EBML, uint_el(0x4286, 1) + uint_el(0x42F7, 1) + uint_el(0x42F2, 4) + uint_el(0x42F3, 8)
-                + el(DOCTYPE, b"webm") + uint_el(0x4287, 4) + uint_el(0x4285, 2))
-    info = el(INFO, uint_el(TIMESCALE, 1_000_000) + float_el(DURATION, len(packets) * ms)
-              + el(MUXAPP, b"stereourban") + el(WRITEAPP, b"stereourban"))
-    video = uint_el(PIXELWIDTH, width) + uint_el(PIXELHEIGHT, height)
-    if stereo_mode is not None:
-        video += uint_el(STEREOMODE, stereo_mode)
-    video += projection
-    tracks = el(TRACKS, el(TRACKENTRY, uint_el(TRACKNUMBER, 1) + uint_el(TRACKUID, 1) + uint_el(TRACKTYPE, 1)
-                                       + el(CODECID, codec_id.encode()) + el(VIDEO, video)))
-    clusters, cues, pos = [], [], 0
-    seekhead_len = len(_seekhead(0, 0, 0))  # fixed-width positions: its length does not depend on them
-    base = seekhead_len + len(info) + len(tracks)
-    current: list[bytes] = []
-    start_ms = 0
-
-    def close() -> None:
-        nonlocal pos
-        if current:
-            clusters.append(el(CLUSTER, uint_el(TIMESTAMP, start_ms) + b"".join(current)))
-            pos += len(clusters[-1])
-
-    for pts, key, data in packets:
-        t = int(round(pts * ms))
-        if key or not current or t - start_ms > 30000:
-            close()
-            if key:
-                cues.append((t, base + pos))
-            current, start_ms = [], t
-        block = b"\x81" + struct.pack(">h", t - start_ms) + (b"\x80" if key else b"\x00") + data
-        current.append(el(SIMPLEBLOCK, block))
-    close()
-    cues_el = el(CUES, b"".join(el(CUEPOINT, uint_el(CUETIME, t) + el(CUETRACKPOS, uint_el(CUETRACK, 1)
-                                                                         + uint_el(CUECLUSTERPOS, p, 8)))
-                                for t, p in cues))
-    seekhead = _seekhead(seekhead_len, seekhead_len + len(info), base + pos)
-    body = seekhead + info + tracks + b"".join(clusters) + cues_el
-    Path(path).write_bytes(header + el(SEGMENT, body, 8))
-
-
-def _seekhead(info_pos: int, tracks_pos: int, cues_pos: int) -> bytes:
-    def seek(eid: int, p: int) -> bytes:
-        return el(SEEK, el(SEEKID, eid.to_bytes(4, "big")) + uint_el(SEEKPOS, p, 8))
-
-    return el(SEEKHEAD, seek(INFO, info_pos) + seek(TRACKS, tracks_pos) + seek(CUES, cues_pos))

@@ -29,6 +29,11 @@ class MeshError(ValueError):
 
 
 TRIANGLES, STRIP, FAN = 0, 1, 2
+# ExoPlayer's ProjectionDecoder limits (a mesh past them plays as a plain sphere there), and ours
+MAX_COORDINATES, MAX_VERTICES, MAX_INDICES = 10_000, 32_000, 128_000  # per mesh, per mesh, per list
+MAX_LISTS = 64  # vertex lists per mesh
+MAX_INFLATED = 4 << 20  # bytes a dfl8 payload may inflate to (a mesh at every cap needs < 1 MiB)
+LATTICE_STEP_DEG, FISHEYE_STEP_DEG = 1.5, 2.0  # the project's meshes, within the caps (1 degree is past them)
 
 
 @dataclass
@@ -63,6 +68,8 @@ class Mesh:
             raise MeshError("mesh has no triangles for the video texture (texture id 0)")
         tri = np.concatenate(out).astype(np.int64)
         ok = (tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])
+        if not ok.any():
+            raise MeshError("mesh has only degenerate triangles for the video texture")
         return tri[ok]
 
 
@@ -70,12 +77,15 @@ class _Bits:
     def __init__(self, data: bytes):
         self.data, self.pos = data, 0  # pos in bits
 
+    def _need(self, end: int) -> None:
+        if end > 8 * len(self.data):
+            raise MeshError(f"mesh box truncated: needs {(end + 7) // 8} bytes, has {len(self.data)}")
+
     def read(self, n: int) -> int:
         if n == 0:
             return 0
         end = self.pos + n
-        if end > 8 * len(self.data):
-            raise MeshError(f"mesh box truncated: needs {(end + 7) // 8} bytes, has {len(self.data)}")
+        self._need(end)
         first, last = self.pos // 8, (end - 1) // 8
         chunk = int.from_bytes(self.data[first:last + 1], "big")
         chunk >>= (8 * (last + 1) - end)
@@ -83,13 +93,14 @@ class _Bits:
         return chunk & ((1 << n) - 1)
 
     def read_many(self, n: int, count: int) -> np.ndarray:
-        """``count`` fields of ``n`` bits each, vectorised."""
-        if count == 0 or n == 0:
-            return np.zeros(count, np.int64)
+        """``count`` fields of ``n`` bits each, vectorised; only the bytes they occupy are unpacked."""
+        if count <= 0 or n == 0:
+            return np.zeros(max(count, 0), np.int64)
         end = self.pos + n * count
-        if end > 8 * len(self.data):
-            raise MeshError(f"mesh box truncated: needs {(end + 7) // 8} bytes, has {len(self.data)}")
-        bits = np.unpackbits(np.frombuffer(self.data, np.uint8, count=(end + 7) // 8))[self.pos:end]
+        self._need(end)
+        first = self.pos // 8
+        raw = np.frombuffer(self.data, np.uint8, count=(end + 7) // 8 - first, offset=first)
+        bits = np.unpackbits(raw)[self.pos - 8 * first:end - 8 * first]
         weights = (1 << np.arange(n - 1, -1, -1, dtype=np.int64))
         self.pos = end
         return bits.reshape(count, n).astype(np.int64) @ weights
@@ -133,38 +144,51 @@ def _zigzag(d: np.ndarray) -> np.ndarray:
     return np.where(d >= 0, d * 2, -d * 2 - 1)
 
 
+def _count(r: _Bits, what: str, cap: int) -> int:
+    n = r.read(32)
+    if n >> 31:
+        raise MeshError(f"mesh box: {what} {n} has its reserved (sign) bit set")
+    if n <= 0 or n > cap:
+        raise MeshError(f"mesh box: {what} {n} outside 1..{cap}")
+    return n
+
+
 def parse_mesh(body: bytes) -> Mesh:
-    """A ``mesh`` box's body (after its 8-byte header)."""
+    """A ``mesh`` box's body (after its 8-byte header); MeshError for anything a player would refuse."""
     r = _Bits(body)
-    n_coord = r.read(32)
-    if n_coord >> 31:
-        raise MeshError("mesh box: reserved bit set in coordinate_count")
-    if 4 * n_coord > len(body):
-        raise MeshError(f"mesh box truncated: {n_coord} coordinates do not fit in {len(body)} bytes")
-    coords = np.frombuffer(body, ">f4", count=n_coord, offset=4).astype(np.float64)
+    n_coord = _count(r, "coordinate count", MAX_COORDINATES)
+    r._need(32 + 32 * n_coord)
+    with np.errstate(invalid="ignore"):  # NaN coordinates are refused below, by the vertices that use them
+        coords = np.frombuffer(body, ">f4", count=n_coord, offset=4).astype(np.float64)
     r.pos = 32 + 32 * n_coord
-    n_vert = r.read(32)
-    if n_vert >> 31:
-        raise MeshError("mesh box: reserved bit set in vertex_count")
-    ccsb = _bits_for(n_coord)
-    deltas = _unzigzag(r.read_many(ccsb, 5 * n_vert).reshape(n_vert, 5)) if n_vert else np.zeros((0, 5), np.int64)
-    idx = np.cumsum(deltas, axis=0)
-    if n_vert and (idx.min() < 0 or idx.max() >= n_coord):
-        raise MeshError(f"mesh box: a vertex refers to coordinate {int(idx.max())} of {n_coord}")
-    xyz = coords[idx[:, :3]] if n_vert else np.zeros((0, 3))
-    uv = coords[idx[:, 3:]] if n_vert else np.zeros((0, 2))
+    n_vert = _count(r, "vertex count", MAX_VERTICES)
+    idx = np.cumsum(_unzigzag(r.read_many(_bits_for(n_coord), 5 * n_vert).reshape(n_vert, 5)), axis=0)
+    if idx.min() < 0 or idx.max() >= n_coord:
+        bad = int(idx.min()) if idx.min() < 0 else int(idx.max())
+        raise MeshError(f"mesh box: a vertex refers to coordinate {bad} of {n_coord}")
+    xyz, uv = coords[idx[:, :3]], coords[idx[:, 3:]]
+    if not (np.isfinite(xyz).all() and np.isfinite(uv).all()):
+        raise MeshError("mesh box: a vertex has a NaN or infinite coordinate")
+    if (np.linalg.norm(xyz, axis=1) < 1e-6).any():
+        raise MeshError("mesh box: a vertex sits at the sphere's centre (no direction)")
+    if uv.min() < -1e-6 or uv.max() > 1 + 1e-6:
+        raise MeshError(f"mesh box: texture coordinates {uv.min():.3g}..{uv.max():.3g} leave the frame (0..1)")
     r.align()
-    n_lists = r.read(32)
+    n_lists = _count(r, "vertex list count", MAX_LISTS)
     vcsb = _bits_for(n_vert)
     lists = []
     for _ in range(n_lists):
-        tex, kind, count = r.read(8), r.read(8), r.read(32)
+        tex, kind = r.read(8), r.read(8)
+        count = _count(r, "index count", MAX_INDICES)
         ind = np.cumsum(_unzigzag(r.read_many(vcsb, count)))
-        if count and (ind.min() < 0 or ind.max() >= n_vert):
-            raise MeshError(f"mesh box: a vertex list refers to vertex {int(ind.max())} of {n_vert}")
+        if ind.min() < 0 or ind.max() >= n_vert:
+            bad = int(ind.min()) if ind.min() < 0 else int(ind.max())
+            raise MeshError(f"mesh box: a vertex list refers to vertex {bad} of {n_vert}")
+        if kind not in (TRIANGLES, STRIP, FAN):
+            raise MeshError(f"mesh vertex list of unknown type {kind} (0 triangles, 1 strip, 2 fan)")
         lists.append((tex, kind, ind.astype(np.int64)))
         r.align()
-    return Mesh(xyz, uv, lists)
+    return Mesh(np.clip(xyz, -1e6, 1e6), np.clip(uv, 0.0, 1.0), lists)
 
 
 def encode_mesh(mesh: Mesh) -> bytes:
@@ -172,6 +196,10 @@ def encode_mesh(mesh: Mesh) -> bytes:
     values = np.concatenate([mesh.xyz.ravel(), mesh.uv.ravel()]).astype(">f4")
     coords, inverse = np.unique(values, return_inverse=True)
     n_v = len(mesh.xyz)
+    longest = max((len(ind) for _, _, ind in mesh.lists), default=0)
+    if len(coords) > MAX_COORDINATES or n_v > MAX_VERTICES or longest > MAX_INDICES or len(mesh.lists) > MAX_LISTS:
+        raise ValueError(f"mesh of {len(coords)} coordinates, {n_v} vertices, lists up to {longest} indices: past "
+                         f"the caps ({MAX_COORDINATES}, {MAX_VERTICES}, {MAX_INDICES}) players hold to; use a coarser step")
     idx = np.concatenate([inverse[:3 * n_v].reshape(n_v, 3), inverse[3 * n_v:].reshape(n_v, 2)], axis=1)
     w = _BitWriter()
     w.write(len(coords), 32)
@@ -195,16 +223,21 @@ def parse_mshp(payload: bytes) -> list[Mesh]:
     """The meshes of an ``mshp`` payload (FullBox version/flags first); one or two."""
     if len(payload) < 12:
         raise MeshError(f"mshp payload truncated: {len(payload)} bytes (needs at least 12)")
+    if payload[0] != 0:
+        raise MeshError(f"mshp version {payload[0]} is not supported (0)")
     crc, fourcc = struct.unpack(">I4s", payload[4:12])
     actual = zlib.crc32(payload[8:]) & 0xFFFFFFFF
     if actual != crc:
         raise MeshError(f"mshp CRC mismatch: stored {crc:08x}, computed {actual:08x} (corrupt or truncated)")
     data = payload[12:]
     if fourcc == b"dfl8":
+        inflate = zlib.decompressobj(-15)
         try:
-            data = zlib.decompress(data, -15)
+            data = inflate.decompress(data, MAX_INFLATED)
         except zlib.error as e:
             raise MeshError(f"mshp dfl8 data does not inflate: {e}") from None
+        if inflate.unconsumed_tail:
+            raise MeshError(f"mshp dfl8 data inflates past {MAX_INFLATED} bytes (no mesh within the caps needs that)")
     elif fourcc != b"raw ":
         raise MeshError(f"mshp encoding {fourcc!r} is not supported (raw, dfl8)")
     meshes, off = [], 0
@@ -213,10 +246,12 @@ def parse_mshp(payload: bytes) -> list[Mesh]:
         if size < 8 or off + size > len(data):
             raise MeshError(f"mshp: box {typ!r} of {size} bytes runs past the end ({len(data) - off} left)")
         if typ == b"mesh":
+            if len(meshes) == 2:
+                raise MeshError("mshp holds more than two mesh boxes (the RFC allows one or two)")
             meshes.append(parse_mesh(data[off + 8:off + size]))
         off += size
-    if not 1 <= len(meshes) <= 2:
-        raise MeshError(f"mshp holds {len(meshes)} mesh boxes (the RFC allows one or two)")
+    if not meshes:
+        raise MeshError("mshp holds no mesh box")
     return meshes
 
 
@@ -247,7 +282,7 @@ def _lattice_triangles(rows: int, cols: int) -> np.ndarray:
     return np.concatenate([np.stack([a, d, b], 1), np.stack([b, d, e], 1)]).ravel()
 
 
-def equirect_lattice(hfov_deg: float = 180.0, vfov_deg: float = 180.0, step_deg: float = 1.0) -> Mesh:
+def equirect_lattice(hfov_deg: float = 180.0, vfov_deg: float = 180.0, step_deg: float = LATTICE_STEP_DEG) -> Mesh:
     """A mesh for an equirect eye of ``hfov`` x ``vfov`` degrees: a lattice of directions whose
     uv are their longitude and latitude, linearly (what YouTube's VR180 'mesh' streams hold)."""
     lon = np.radians(np.linspace(-hfov_deg / 2, hfov_deg / 2, int(round(hfov_deg / step_deg)) + 1))
@@ -260,7 +295,7 @@ def equirect_lattice(hfov_deg: float = 180.0, vfov_deg: float = 180.0, step_deg:
     return Mesh(xyz, uv, [(0, TRIANGLES, _lattice_triangles(len(lat), len(lon)))])
 
 
-def fisheye_mesh(fov_deg: float, step_deg: float = 1.0, width: int = 1, height: int = 1) -> Mesh:
+def fisheye_mesh(fov_deg: float, step_deg: float = FISHEYE_STEP_DEG, width: int = 1, height: int = 1) -> Mesh:
     """An equidistant fisheye mesh (a VR180 camera's): rings of directions around the optical
     axis whose uv lie at radius proportional to their angle, the image circle inscribed in a
     ``width`` x ``height`` eye (diameter: the smaller side), as ``geometry.camera.Fisheye`` lays it out."""

@@ -61,6 +61,7 @@ class ProbeResult:
     fisheye_fov_deg: float | None = None
     mesh: dict[str, Any] | None = None  # kind (equirect-lattice, fisheye, mesh), coverage, size, digest
     pose_ypr_deg: list[float] | None = None  # the projection's pose (prhd / ProjectionPose*)
+    eye_offset_deg: list[float] | None = None  # equirect: the crop centre's yaw (right) and pitch (up)
     eye_rects: list[list[int]] = field(default_factory=list)  # (x, y, w, h) of the left and right eye
     metadata: dict[str, Any] = field(default_factory=dict)
     content: dict[str, Any] = field(default_factory=dict)
@@ -90,7 +91,7 @@ def _side_data_metadata(frame) -> dict[str, Any]:
     return out
 
 
-def _decode_at(container, stream, t: float, tolerance_s: float) -> np.ndarray | None:
+def decode_at(container, stream, t: float, tolerance_s: float) -> np.ndarray | None:
     """The frame shown at ``t`` seconds (RGB), or None if none decodes within ``tolerance_s``
     (a truncated file seeks back to the last frames it still has)."""
     import av
@@ -118,6 +119,7 @@ def _open(path: Path):
     try:
         container = av.open(str(path))
     except (av.error.FFmpegError, OSError, ValueError) as e:
+        _refuse_bad_bounds(path)  # FFmpeg refuses such a file without saying why
         raise Broken(f"not a readable media file ({type(e).__name__}: {e})") from None
     try:
         if not container.streams.video:
@@ -138,6 +140,18 @@ def _open(path: Path):
         container.close()
         raise
     return container, vs, first
+
+
+def _refuse_bad_bounds(path: Path) -> None:
+    """Refused with the reason when an MP4's equirect bounds leave no field of view."""
+    from .spherical import read
+
+    try:
+        info = read(path)
+    except (OSError, ValueError):
+        return
+    if info.projection == "equirect" and info.bounds:
+        _equirect(info.bounds, "metadata")
 
 
 def _timing(container, vs) -> tuple[int, int, float, float]:
@@ -179,6 +193,10 @@ def _layout(layout_override: str | None, meta: dict[str, Any]) -> tuple[str, str
         raise Refused("mono: st3d metadata says monoscopic")
     if meta["st3d"] in ("sbs", "rl", "tb"):
         return meta["st3d"], "metadata"
+    if meta["st3d"] == "custom" and meta["sv3d"] == "mesh":
+        return "custom", "metadata"  # stereo-custom: two meshes say where each eye is
+    if meta["st3d"] == "custom":
+        raise Refused("stereo-custom without a mesh projection: nothing says where each eye is")
     if meta["st3d"]:
         raise Refused(f"stereo mode {meta['st3d']} not supported")
     return "", "content"
@@ -193,6 +211,28 @@ class _Projection:
     fisheye_fov: float | None = None
     mesh: dict[str, Any] | None = None
     rects: list | None = None  # for a mesh: from its uv
+    offset: list[float] | None = None  # equirect: (yaw right, pitch up) of the crop's centre, degrees
+
+
+def _equirect(b: tuple[float, float, float, float], source: str) -> _Projection:
+    """An equirect eye from its crop bounds (top, bottom, left, right); asymmetric bounds move the
+    eye's centre (carried as an offset), bounds that leave no field of view are refused."""
+    if not all(0.0 <= v < 1.0 for v in b) or b[0] + b[1] >= 1.0 or b[2] + b[3] >= 1.0:
+        raise Refused(f"equirect crop bounds (top, bottom, left, right) {tuple(round(v, 4) for v in b)} leave no "
+                      "field of view: each must be in [0, 1) and top + bottom, left + right below 1; fix the "
+                      "file's metadata or set projection=equirect in the manifest")
+    yaw, pitch = 180.0 * (b[2] - b[3]), 90.0 * (b[1] - b[0])
+    offset = [round(yaw, 6), round(pitch, 6)] if max(abs(yaw), abs(pitch)) > 1e-6 else None
+    return _Projection("equirect", source, 360.0 * (1 - b[2] - b[3]), 180.0 * (1 - b[0] - b[1]), offset=offset)
+
+
+def _mesh_fov(eye) -> tuple[float, float]:
+    """(horizontal, vertical) degrees a mesh eye covers along the horizon and the forward meridian."""
+    a = np.radians(np.arange(-180.0, 180.0, 0.25))
+    horizon = np.stack([np.sin(a), np.zeros_like(a), np.cos(a)], 1)  # OpenCV axes: z forward, y down
+    e = a[np.abs(a) <= np.pi / 2]
+    meridian = np.stack([np.zeros_like(e), -np.sin(e), np.cos(e)], 1)
+    return 0.25 * float(eye.covers(horizon).sum()), min(180.0, 0.25 * float(eye.covers(meridian).sum()))
 
 
 def _projection(meta: dict[str, Any], layout: str, layout_source: str, override: str | None, fov_deg: float | None,
@@ -204,8 +244,13 @@ def _projection(meta: dict[str, Any], layout: str, layout_source: str, override:
         return _Projection("fisheye", "manifest", fov_deg, fov_deg, fisheye_fov=fov_deg)
     if override == "equirect":
         b = meta["bounds"] if meta["sv3d"] == "equirect" and meta["bounds"] else (0.0, 0.0, 0.25, 0.25)
-        return _Projection("equirect", "manifest", 360.0 * (1 - b[2] - b[3]), 180.0 * (1 - b[0] - b[1]))
+        return _equirect(b, "manifest")
     where = "metadata"  # which container structure said it: metadata["source"]
+    if meta.get("error"):
+        raise Refused(f"{meta['source']}: {meta['error']}")
+    if meta["sv3d"] == "flat":
+        raise Refused("V1 spherical metadata says Spherical=false: a flat (3D) film, not VR180; set layout and "
+                      "projection=equirect in the manifest only if it really is 180-degree footage")
     if meta["sv3d"] == "mesh":
         try:
             eyes, meshes = mesh_eyes(meta["private"], meta["st3d"] or layout, width, height)
@@ -217,14 +262,17 @@ def _projection(meta: dict[str, Any], layout: str, layout_source: str, override:
         if info["kind"] == "fisheye":
             hfov = vfov = info["fov_deg"]
         else:
-            hfov, vfov = info["yaw_deg"][1] - info["yaw_deg"][0], info["pitch_deg"][1] - info["pitch_deg"][0]
+            hfov, vfov = _mesh_fov(eyes[0][0])  # measured: a mesh's vertex extremes say little of its coverage
+            info.update(hfov_deg=hfov, vfov_deg=vfov)
         return _Projection("mesh", where, hfov, vfov, fisheye_fov=info.get("fov_deg"), mesh=info,
                            rects=[list(r) for _, r in eyes])
+    if meta["sv3d"] and meta["sv3d"].startswith("unknown("):
+        raise Refused(f"unknown projection in the {meta['source']}: {meta['sv3d'][8:-1]} (StereoUrban reads equi, "
+                      "mshp/ytmp meshes and fisheye via the manifest)")
     if meta["sv3d"] in ("cubemap", "fisheye") or (meta["sv3d"] and meta["sv3d"] != "equirect"):
         raise Refused(f"{meta['sv3d']} projection not supported")
     if meta["sv3d"] == "equirect":
-        b = meta["bounds"] or (0.0, 0.0, 0.0, 0.0)
-        return _Projection("equirect", where, 360.0 * (1 - b[2] - b[3]), 180.0 * (1 - b[0] - b[1]))
+        return _equirect(meta["bounds"] or (0.0, 0.0, 0.0, 0.0), where)
     if layout_source == "manifest":
         return _Projection("equirect", "assumed (manifest layout, no sv3d)", 180.0, 180.0)
     if meta["st3d"]:
@@ -255,12 +303,12 @@ def _frames_across(container, vs, first, duration: float, fps: float, n: int) ->
     frames = [first.to_ndarray(format="rgb24")]
     tol = max(2.5 / fps, 0.5)
     for t in times[1:]:
-        img = _decode_at(container, vs, t, tol)
+        img = decode_at(container, vs, t, tol)
         if img is None:
             raise Broken(f"truncated or corrupt: no frame decodes at {t:.1f} s of {duration:.1f} s")
         frames.append(img)
     last_t = max(0.0, duration - 1.0 / fps * 2)
-    if duration > 0 and _decode_at(container, vs, last_t, tol) is None:
+    if duration > 0 and decode_at(container, vs, last_t, tol) is None:
         raise Broken(f"truncated: no frame decodes near the end ({last_t:.1f} s of {duration:.1f} s)")
     return frames
 
@@ -328,7 +376,7 @@ def probe(path: str | Path, layout_override: str | None = None, check_frames: in
             layout=layout, layout_source=layout_source, projection=proj.kind, projection_source=proj.source,
             eye_width=ew, eye_height=eh, eye_hfov_deg=proj.hfov, eye_vfov_deg=proj.vfov, pix_fmt=pix_fmt,
             bit_depth=depth, stereo_mode=meta["st3d"], fisheye_fov_deg=proj.fisheye_fov, mesh=proj.mesh,
-            pose_ypr_deg=list(meta["pose"]) if meta["pose"] else None, eye_rects=rects,
+            pose_ypr_deg=list(meta["pose"]) if meta["pose"] else None, eye_offset_deg=proj.offset, eye_rects=rects,
             metadata={k: v for k, v in meta.items() if k != "private"}, content=content)
 
 
@@ -340,4 +388,5 @@ def summarise(p: ProbeResult) -> dict[str, Any]:
             "duration_s": round(p.duration_s, 3), "codec": p.codec, "size": f"{p.width}x{p.height}",
             "container": p.container.split(",")[0], "bit_depth": p.bit_depth, "projection": kind,
             "projection_source": p.projection_source, "stereo_mode": p.stereo_mode,
-            "stereo_match_ratio": round(p.content.get("stereo_match_ratio", math.nan), 3)}
+            "stereo_match_ratio": round(p.content.get("stereo_match_ratio", math.nan), 3),
+            **({"metadata_conflict": p.metadata["conflict"]} if p.metadata.get("conflict") else {})}

@@ -1,12 +1,18 @@
-"""Google's spherical video metadata (v2) in MP4 files: read and write ``st3d`` / ``sv3d``.
+"""Google's spherical video metadata in MP4 files: read V1 (XML) and V2 (``st3d`` / ``sv3d``), write V2.
 
-The boxes live inside the video track's sample entry (``moov/trak/mdia/minf/stbl/stsd/avc1``),
+V2 boxes live inside the video track's sample entry (``moov/trak/mdia/minf/stbl/stsd/avc1``),
 as Google's spatial-media injector writes them:
 
-- ``st3d``: full box + 1 byte stereo mode (0 mono, 1 top-bottom, 2 left-right, 4 right-left);
+- ``st3d``: full box + 1 byte stereo mode (0 mono, 1 top-bottom, 2 left-right, 3 stereo-custom, 4 right-left);
 - ``sv3d`` > ``svhd`` (source name) + ``proj`` > ``prhd`` (yaw, pitch, roll, 16.16 degrees) and one of
   ``equi`` (bounds top, bottom, left, right as 0.32 fractions of the frame cropped away),
-  ``cbmp`` (cube map) or ``mshp`` (mesh, e.g. YouTube's VR180 fisheye).
+  ``cbmp`` (cube map) or ``mshp`` (mesh, e.g. YouTube's VR180 fisheye; ``ytmp`` is its early
+  name, still in ExoPlayer's test data). Any other projection box is reported by its name.
+
+V1 (the injector's default) is RDF/XML in a ``uuid`` box (ffcc8263-f855-4a93-8814-587a02521fdd)
+of the video ``trak``: ``Spherical``, ``ProjectionType``, ``StereoMode`` and the crop
+(``CroppedAreaImageWidthPixels`` ... ``FullPanoHeightPixels``, per eye), read into the same
+fields. Where a file has both, V2 wins and a contradiction is named in ``conflict``.
 
 FFmpeg's mov muxer drops them on re-encode unless run at ``-strict unofficial``; PyAV cannot
 set stream side data, so ``inject`` rewrites the box tree of a finished file instead.
@@ -23,6 +29,9 @@ from ..workspace import atomic_write_bytes
 CONTAINERS = {b"moov", b"trak", b"mdia", b"minf", b"stbl", b"sv3d", b"proj", b"edts", b"udta", b"dinf"}
 VISUAL_ENTRIES = {b"avc1", b"avc3", b"hvc1", b"hev1", b"vp09", b"av01", b"mp4v"}
 STEREO_MODES = {0: "mono", 1: "tb", 2: "sbs", 3: "custom", 4: "rl"}
+V1_UUID = bytes.fromhex("ffcc8263f8554a938814587a02521fdd")
+V1_STEREO = {"mono": "mono", "left-right": "sbs", "top-bottom": "tb"}
+MAX_XML = 64 << 10  # a V1 document is a few hundred bytes
 
 
 @dataclass(frozen=True)
@@ -32,6 +41,9 @@ class SphericalInfo:
     bounds: tuple[float, float, float, float] | None  # equirect crop (top, bottom, left, right), fractions
     yaw_pitch_roll: tuple[float, float, float] | None = None
     private: bytes = b""  # the projection box's payload (for a mesh: the mshp bytes, see video/mesh.py)
+    version: str = ""  # "v2", "v1", "v1+v2" or "" without metadata
+    conflict: str | None = None  # what V1 says that V2 contradicts (V2 wins)
+    error: str | None = None  # metadata present but unusable (e.g. a V1 crop outside its panorama)
 
     @property
     def hfov_deg(self) -> float | None:
@@ -124,35 +136,113 @@ def _moov_bytes(path: Path) -> bytes:
     return b""
 
 
+def _v2(data: bytes, entry) -> dict:
+    """st3d/sv3d of the video sample entry ``entry`` (empty: none)."""
+    out: dict = {}
+    typ, start, hdr, size = entry[-1]
+    for t, s, h, z in _boxes(data, start + hdr + 78, start + size):
+        if t == b"st3d" and z >= h + 5:
+            out["stereo"] = STEREO_MODES.get(data[s + h + 4], f"unknown({data[s + h + 4]})")
+        elif t == b"sv3d":
+            out["projection"] = None
+            seen = []
+            for t2, s2, h2, z2 in _boxes(data, s + h, s + z):
+                seen.append(t2)
+                if t2 != b"proj":
+                    continue
+                for t3, s3, h3, z3 in _boxes(data, s2 + h2, s2 + z2):
+                    body = data[s3 + h3 + 4:s3 + z3]
+                    seen.append(t3)
+                    if t3 == b"prhd" and len(body) >= 12:
+                        out["yaw_pitch_roll"] = tuple(v / 65536.0 for v in struct.unpack(">iii", body[:12]))
+                    elif t3 == b"equi" and len(body) >= 16:
+                        out["projection"] = "equirect"
+                        out["bounds"] = tuple(v / 2**32 for v in struct.unpack(">IIII", body[:16]))
+                    elif t3 == b"cbmp":
+                        out["projection"] = "cubemap"
+                    elif t3 in (b"mshp", b"ytmp"):  # ytmp: the early name of mshp
+                        out["projection"] = "mesh"
+                        out["private"] = bytes(data[s3 + h3:s3 + z3])
+            if out["projection"] is None:
+                names = ", ".join(repr(b.decode("latin-1")) for b in seen if b not in (b"svhd", b"proj", b"prhd"))
+                out["projection"] = f"unknown(sv3d holds {names or 'no projection box'})"
+    return out
+
+
+def _v1(data: bytes, trak: tuple) -> dict:
+    """The V1 XML of a video ``trak`` read into V2's fields (empty: none)."""
+    _, start, hdr, size = trak
+    for t, s, h, z in _boxes(data, start + hdr, start + size):
+        if t == b"uuid" and data[s + h:s + h + 16] == V1_UUID:
+            return parse_v1_xml(data[s + h + 16:s + z])
+    return {}
+
+
+def parse_v1_xml(xml: bytes) -> dict:
+    """{stereo, projection, bounds, spherical, error} of a V1 RDF document (``GSpherical:`` tags)."""
+    import xml.etree.ElementTree as ET
+
+    if len(xml) > MAX_XML or b"<!DOCTYPE" in xml or b"<!ENTITY" in xml:
+        return {"projection": "unknown(V1 XML)",
+                "error": f"V1 XML of {len(xml)} bytes with a DOCTYPE/ENTITY or over {MAX_XML} bytes: not read"}
+    try:
+        root = ET.fromstring(xml.rstrip(b"\0"))
+    except ET.ParseError as e:
+        return {"projection": "unknown(V1 XML)", "error": f"V1 XML does not parse ({e})"}
+    tags = {el.tag.rsplit("}", 1)[-1]: (el.text or "").strip() for el in root.iter()}
+    out: dict = {"spherical": tags.get("Spherical", "").lower() == "true"}
+    if "StereoMode" in tags:
+        out["stereo"] = V1_STEREO.get(tags["StereoMode"].lower(), f"unknown({tags['StereoMode']})")
+    proj = tags.get("ProjectionType", "equirectangular").lower()
+    out["projection"] = "equirect" if proj == "equirectangular" else f"unknown(V1 {proj})"
+    if not out["spherical"]:
+        out["projection"] = "flat"
+    crop = ("CroppedAreaImageWidthPixels", "CroppedAreaImageHeightPixels", "FullPanoWidthPixels",
+            "FullPanoHeightPixels", "CroppedAreaLeftPixels", "CroppedAreaTopPixels")
+    if any(k in tags for k in crop[:4]):
+        try:
+            w, h, fw, fh = (int(tags[k]) for k in crop[:4])
+            left, top = int(tags.get(crop[4], 0)), int(tags.get(crop[5], 0))
+        except (KeyError, ValueError):
+            out["error"] = "V1 crop incomplete or not integers (needs the width, height and full panorama size)"
+            return out
+        if not (0 < w <= fw and 0 < h <= fh and 0 <= left <= fw - w and 0 <= top <= fh - h):
+            out["error"] = (f"V1 crop {w}x{h} at ({left}, {top}) does not fit its {fw}x{fh} panorama: "
+                            "fix the CroppedArea*/FullPano* values")
+            return out
+        out["bounds"] = (top / fh, (fh - top - h) / fh, left / fw, (fw - left - w) / fw)
+    elif out["projection"] == "equirect":
+        out["bounds"] = (0.0, 0.0, 0.0, 0.0)  # no crop: each eye is the full 360 x 180 panorama (the RFC's default)
+    return out
+
+
+def _conflict(v1: dict, v2: dict) -> str | None:
+    said = []
+    for key in ("stereo", "projection"):
+        if v1.get(key) and v2.get(key) and v1[key] != v2[key]:
+            said.append(f"{key} {v1[key]} (V1) vs {v2[key]} (V2)")
+    b1, b2 = v1.get("bounds"), v2.get("bounds")
+    if b1 and b2 and max(abs(a - b) for a, b in zip(b1, b2)) > 1e-3:
+        said.append(f"crop bounds {tuple(round(b, 4) for b in b1)} (V1) vs {tuple(round(b, 4) for b in b2)} (V2)")
+    return "; ".join(said) or None
+
+
 def read(path: str | Path) -> SphericalInfo:
     """Spherical metadata of an MP4/MOV file (all None for other files or none present)."""
     data = _moov_bytes(Path(path))
     entry = _find_video_entry(data)
-    stereo = projection = None
-    bounds = ypr = None
-    private = b""
-    if entry:
-        typ, start, hdr, size = entry[-1]
-        for t, s, h, z in _boxes(data, start + hdr + 78, start + size):
-            if t == b"st3d" and z >= h + 5:
-                stereo = STEREO_MODES.get(data[s + h + 4], f"unknown({data[s + h + 4]})")
-            elif t == b"sv3d":
-                for t2, s2, h2, z2 in _boxes(data, s + h, s + z):
-                    if t2 != b"proj":
-                        continue
-                    for t3, s3, h3, z3 in _boxes(data, s2 + h2, s2 + z2):
-                        body = data[s3 + h3 + 4:s3 + z3]
-                        if t3 == b"prhd" and len(body) >= 12:
-                            ypr = tuple(v / 65536.0 for v in struct.unpack(">iii", body[:12]))
-                        elif t3 == b"equi" and len(body) >= 16:
-                            projection = "equirect"
-                            bounds = tuple(v / 2**32 for v in struct.unpack(">IIII", body[:16]))
-                        elif t3 == b"cbmp":
-                            projection = "cubemap"
-                        elif t3 == b"mshp":
-                            projection = "mesh"
-                            private = bytes(data[s3 + h3:s3 + z3])
-    return SphericalInfo(stereo, projection, bounds, ypr, private)
+    if not entry:
+        return SphericalInfo(None, None, None)
+    v2, v1 = _v2(data, entry), _v1(data, entry[1])
+    if not v2 and not v1:
+        return SphericalInfo(None, None, None)
+    got = {**v1, **v2}  # V2 wins; V1 fills what V2 leaves out
+    if v2.get("projection"):
+        got["bounds"], got["error"] = v2.get("bounds"), None
+    version = "v1+v2" if v1 and v2 else "v2" if v2 else "v1"
+    return SphericalInfo(got.get("stereo"), got.get("projection"), got.get("bounds"), got.get("yaw_pitch_roll"),
+                         got.get("private", b""), version, _conflict(v1, v2) if v1 and v2 else None,
+                         got.get("error"))
 
 
 def _full_box(typ: bytes, body: bytes) -> bytes:
@@ -187,12 +277,16 @@ def inject(path: str | Path, stereo: str, bounds: tuple[float, float, float, flo
     Box sizes on the path up are grown; chunk offsets (stco/co64) are shifted when moov
     precedes mdat.
     """
+    inject_boxes(path, build_boxes(stereo, bounds, mesh, yaw_pitch_roll))
+
+
+def inject_boxes(path: str | Path, extra: bytes) -> None:
+    """Append the boxes ``extra`` to the video sample entry of an MP4 in place (see ``inject``)."""
     path = Path(path)
     data = bytearray(path.read_bytes())
     entry = _find_video_entry(bytes(data))
     if entry is None:
         raise ValueError(f"{path}: no video sample entry to carry spherical metadata")
-    extra = build_boxes(stereo, bounds, mesh, yaw_pitch_roll)
     typ, start, hdr, size = entry[-1]
     insert_at = start + size
     for _, s, h, z in entry:
