@@ -12,7 +12,7 @@ CONFIG ?= pipelines/sample.toml
 SAMPLE_DIR ?= data/sample-source
 JOBS ?= 2
 
-.PHONY: install stages sample corpus test bench clean lock
+.PHONY: install stages sample corpus test bench docs clean lock
 
 $(STAMP): pyproject.toml requirements.lock
 	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
@@ -60,6 +60,12 @@ $(BROWSER_STAMP): $(STAMP)
 	    { apt-get update -q >/dev/null 2>&1 && DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends chromium >/dev/null 2>&1; }; }; } || \
 	  echo "chromium not installed: the report's browser test will be skipped"
 	touch $(BROWSER_STAMP)
+
+# the documentation site (README "Documentation"): the generated reference pages, then MkDocs with
+# warnings as errors into build/site (the suite builds it too: tests/test_docs.py)
+docs: $(STAMP)
+	$(BIN)/python docs/generate.py
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
 
 test: $(RAY_STAMP) $(LEROBOT_STAMP) $(BROWSER_STAMP)
 	$(BIN)/python -m pytest -q tests

@@ -34,13 +34,14 @@ def setting(default: Any = dataclasses.MISSING, *, factory: Callable[[], Any] | 
             choices: tuple | None = None, what: str = "value", at_least: float | None = None,
             above: float | None = None, at_most: float | None = None, pair: bool = False,
             multiple_of: int | None = None, size: int | None = None,
-            rule: Callable[[Any], str] | None = None) -> Any:
+            rule: Callable[[Any], str] | None = None, doc: str = "") -> Any:
     """A dataclass field whose value is checked at load (``validate``): ``choices`` (for a list:
     each element), ``at_least`` / ``above`` / ``at_most`` (each element of a list), ``pair``
     (two numbers, low <= high), ``multiple_of``, ``size`` (a list's length), ``rule`` (a
-    module-level function returning what is wrong, or "")."""
+    module-level function returning what is wrong, or ""). ``doc``: the meaning, for a field
+    declared in code (``make_dataclass``); elsewhere the comment beside the field says it."""
     meta = {k: v for k, v in dict(choices=choices, what=what, at_least=at_least, above=above, at_most=at_most,
-                                  pair=pair, multiple_of=multiple_of, size=size, rule=rule).items()
+                                  pair=pair, multiple_of=multiple_of, size=size, rule=rule, doc=doc).items()
             if v is not None and v is not False}  # 0 is a bound, not an absent rule
     if factory is not None:
         return dataclasses.field(default_factory=factory, metadata=meta)

@@ -6,10 +6,11 @@
   and clip: thumbnail, each stage's status with the reason of a refusal or failure, the key
   figures (duration, kept span, speed, path length, VO inlier ratio, rows, scenario mix);
   sortable by any column, filterable by status and scenario.
-- ``clips/<clip_id>/index.html``: an H.264 MP4 of the rectified left view at the label rate with
-  each row's future waypoints drawn on the ground plane (metric: the clip's calibration and the
-  camera height measured from the row's depth), the sub-goal, the arrival flag and the scenario
-  tags, beside the depth map in colour; the top-down trajectory of each segment coloured by the
+- ``clips/<clip_id>/index.html``: an H.264 MP4 of the rectified left view at the clip's own
+  (odometry) rate, each frame with the nearest row's future waypoints drawn on the ground plane
+  (metric: the clip's calibration and the camera height measured from the row's depth), the
+  sub-goal, the arrival flag and the scenario tags, beside that row's depth on a fixed log
+  colour scale (``DEPTH_RANGE_M``, with its legend); the top-down trajectory of each segment coloured by the
   VO's inlier ratio, with where tracking ended and why; the filter's timeline against its
   thresholds; the rectification check (epipolar lines, residual |dy| histogram, the lens
   rotation found); links to the clip's files.
@@ -28,7 +29,6 @@ import html
 import json
 import os
 import time
-from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -134,43 +134,81 @@ def _rows(ws: Workspace, clip_id: str) -> list[dict[str, Any]]:
     return sorted(pq.read_table(p, columns=cols).to_pylist(), key=lambda r: r["timestamp_s"])
 
 
-def _overlay_video(rows: list[dict[str, Any]], path: Path) -> float:
-    """The rows as an H.264 MP4 (browser-playable: yuv420p, faststart); returns its duration in s."""
-    import av
+DEPTH_RANGE_M = (0.5, 20.0)  # the depth panel's colour scale: log-spaced, near warm, the same in every report
 
-    dts = np.diff([r["timestamp_s"] for r in rows])
-    fps = max(1, int(round(1.0 / float(np.median(dts))))) if len(dts) else 1
+
+def depth_colour(depth_m: np.ndarray) -> np.ndarray:
+    """RGB of a depth map (metres, 0 invalid) on the fixed scale ``DEPTH_RANGE_M``; invalid is black."""
+    lo, hi = DEPTH_RANGE_M
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.clip(np.log(np.maximum(depth_m, 1e-6) / lo) / np.log(hi / lo), 0, 1)
+    col = cv2.applyColorMap(((1.0 - t) * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1].copy()
+    col[~(depth_m > 0)] = 0
+    return col
+
+
+def _depth_legend(width: int) -> np.ndarray:
+    """A colour bar of the depth scale with its metres marked, ``width`` pixels wide."""
+    lo, hi = DEPTH_RANGE_M
+    bar = np.zeros((34, width, 3), np.uint8)
+    d = lo * (hi / lo) ** (np.arange(width) / max(width - 1, 1))
+    bar[:14] = depth_colour(np.tile(d, (14, 1)))
+    for m in (0.5, 1, 2, 5, 10, 20):
+        x = int(round(np.log(m / lo) / np.log(hi / lo) * (width - 1)))
+        text = f"{m:g} m" if m == 20 else f"{m:g}"
+        cv2.line(bar, (x, 10), (x, 16), (255, 255, 255), 1)
+        cv2.putText(bar, text, (min(max(x - 6, 0), width - 8 * len(text)), 29), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                    (255, 255, 255), 1, cv2.LINE_AA)
+    return bar
+
+
+def _overlay_frame(row: dict[str, Any], image: np.ndarray | None) -> np.ndarray:
+    """A frame (or the row's own view) with the row's labels, beside the row's depth and its legend."""
+    img = draw_row(row, image)
+    if row.get("depth_png"):
+        col = depth_colour(decode_png_mm(row["depth_png"][-1]))
+        col = cv2.resize(col, (round(col.shape[1] * img.shape[0] / col.shape[0]), img.shape[0]),
+                         interpolation=cv2.INTER_NEAREST)
+        legend = _depth_legend(col.shape[1])
+        col[-legend.shape[0]:] = legend
+        img = np.concatenate([img, col], axis=1)
+    return img
+
+
+def _overlay_video(rows: list[dict[str, Any]], clip_dir: Path, path: Path) -> float:
+    """The clip at its own (odometry) rate, each frame with the labels of the nearest row, as a
+    browser-playable H.264 MP4 (yuv420p, faststart); returns its duration in s. Without the
+    rectified clip: the rows' own views at the label rate."""
+    from .clips import RectifiedClip
+    from .video.io import H264Writer
+
+    clip = RectifiedClip(clip_dir)
+    times = np.array([r["timestamp_s"] for r in rows])
+    if clip.exists():
+        rate = float(clip.calib.get("rate_hz") or 10.0)
+        frames = ((rows[int(np.argmin(np.abs(times - t)))], left) for _, t, left, _ in clip.pairs())
+    else:
+        dts = np.diff(times)
+        rate = max(1, int(round(1.0 / float(np.median(dts))))) if len(dts) else 1
+        frames = ((r, None) for r in rows)
     tmp = path.with_name(".tmp-" + path.name)
-    with av.open(str(tmp), "w", format="mp4", options={"movflags": "+faststart"}) as c:
-        s = None
-        for k, r in enumerate(rows):
-            img = draw_row(r)
-            if r.get("depth_png"):
-                d = decode_png_mm(r["depth_png"][-1]).astype(np.float32)
-                valid = d > 0
-                near = np.clip(1.0 - d / 20000.0, 0, 1)  # 0..20 m: near is warm
-                col = cv2.applyColorMap((near * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1]
-                col[~valid] = 0
-                col = cv2.resize(col, (round(col.shape[1] * img.shape[0] / col.shape[0]), img.shape[0]),
-                                 interpolation=cv2.INTER_NEAREST)
-                img = np.concatenate([img, col], axis=1)
-            h, w = img.shape[0] // 2 * 2, img.shape[1] // 2 * 2
-            img = np.ascontiguousarray(img[:h, :w])
-            if s is None:
-                s = c.add_stream("libx264", rate=fps)
-                s.width, s.height, s.pix_fmt = w, h, "yuv420p"
-                s.time_base = Fraction(1, fps)
-                s.options = {"crf": "23", "preset": "veryfast", "profile": "main"}
-            f = av.VideoFrame.from_ndarray(img, format="rgb24")
-            f.pts, f.time_base = k, Fraction(1, fps)
-            for p in s.encode(f):
-                c.mux(p)
-        for p in s.encode():
-            c.mux(p)
+    n, w = 0, None
+    try:
+        for row, image in frames:
+            img = _overlay_frame(row, image)
+            img = np.ascontiguousarray(img[:img.shape[0] // 2 * 2, :img.shape[1] // 2 * 2])
+            if w is None:
+                w = H264Writer(tmp, img.shape[1], img.shape[0], rate, crf=23, faststart=True,
+                               options={"profile": "main"})
+            w.write(img)
+            n += 1
+    finally:
+        if w is not None:
+            w.close()
     data = tmp.read_bytes()
     tmp.unlink()
     _write(path, data)
-    return len(rows) / fps
+    return n / rate
 
 
 def _trajectory_png(ws: Workspace, clip_id: str, figures: dict[str, Any]) -> bytes | None:
@@ -319,11 +357,13 @@ def build_clip(ws: Workspace, clip: dict[str, Any], out: Path) -> dict[str, Any]
     odo = (clip["stages"].get("odometry") or {}).get("figures") or {}
     media: list[str] = []
     if rows:
-        duration = _overlay_video(rows, d / "overlay.mp4")
+        duration = _overlay_video(rows, cdir, d / "overlay.mp4")
+        lo, hi = DEPTH_RANGE_M
         media.append(f"<div class=card><h2>Labels at {len(rows)} rows</h2><video id=overlay controls muted "
-                     f"preload=auto src='overlay.mp4' data-duration='{duration:.3f}'></video><p>green: future "
-                     "waypoints on the ground, blue: context positions, red: the sub-goal (a star when arrived); "
-                     "right: depth (warm = near)</p></div>")
+                     f"preload=auto src='overlay.mp4' data-duration='{duration:.3f}'></video><p>the clip at its "
+                     "own rate, each frame with the labels of the nearest row: green: future waypoints on the "
+                     "ground, blue: context positions, red: the sub-goal (a star when arrived); right: that row's "
+                     f"depth on a fixed log scale, {lo:g} m (red) to {hi:g} m (blue), black: no depth</p></div>")
     for name, png in (("trajectory.png", _trajectory_png(ws, cid, odo)), ("filter.png", _filter_png(decision)),
                       ("rectify.png", _rectify_png(cdir, calib) if calib else None), ("thumb.jpg", _thumb(rows, cdir))):
         if png is not None:

@@ -44,8 +44,8 @@ def test_the_import_graph_has_no_circle():
     assert r.returncode == 0 and r.stdout.strip() == "no import circles", r.stdout
 
 
-def test_the_readme_shows_the_graph_as_declared():
-    assert GRAPH.diagram() in (REPO / "README.md").read_text()
+def test_the_architecture_page_shows_the_graph_as_declared():
+    assert GRAPH.diagram() in (REPO / "docs" / "architecture.md").read_text()
     assert GRAPH.names == ["download", "probe", "rectify", "filter", "odometry", "shard"]
     assert GRAPH.downstream("rectify") == ["filter", "odometry", "shard"] and GRAPH.downstream("shard") == []
 

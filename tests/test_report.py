@@ -47,6 +47,30 @@ def test_the_report_lists_every_video_and_clip_with_links_that_exist(site):
     assert {"overlay.mp4", "trajectory.png", "filter.png", "rectify.png", "thumb.jpg"} <= {p.name for p in clip.iterdir()}
 
 
+def test_the_overlay_runs_at_the_clips_rate_and_its_depth_panel_spans_the_metric_scale(site):
+    import av
+    import cv2
+    import numpy as np
+
+    from stereourban.clips import RectifiedClip
+    from stereourban.report import DEPTH_RANGE_M, depth_colour
+
+    ws, out = site
+    with av.open(str(out / "clips" / "walk-c000" / "overlay.mp4")) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    n = len(RectifiedClip(ws.clip_dir("walk-c000")).frames["frame_index"])
+    assert len(frames) == n > 30  # one per odometry frame, not one per label row
+    w = frames[0].shape[1] - RectifiedClip(ws.clip_dir("walk-c000")).calib["width"]  # the depth panel's width
+    panel = frames[n // 2][:-40, -w:].reshape(-1, 3).astype(float)  # above the legend
+    hue = cv2.cvtColor(panel.astype(np.uint8)[None], cv2.COLOR_RGB2HSV)[0, :, 0]
+    lit = panel.sum(1) > 60
+    # near ground warm, far facades cold: the hues spread over the scale, not one flat colour
+    assert np.percentile(hue[lit], 90) - np.percentile(hue[lit], 10) > 40
+    lo, hi = DEPTH_RANGE_M
+    warm, cold = depth_colour(np.array([[lo, hi]]))[0]
+    assert warm[0] > warm[2] and cold[2] > cold[0]  # red at the near end, blue at the far end
+
+
 def test_a_second_run_writes_nothing_and_a_changed_clip_rebuilds_only_its_page(site):
     ws, out = site
     before = _files(out)

@@ -25,8 +25,8 @@ class DepthSettings:
 
     # disparity search range (px, a multiple of 16): the nearest depth is fx * B / this
     depth_disparities: int = setting(64, at_least=16, multiple_of=16)
-    depth_block_size: int = setting(5, at_least=1)
-    depth_uniqueness: int = setting(10, at_least=0)
+    depth_block_size: int = setting(5, at_least=1)  # SGBM's block size, pixels
+    depth_uniqueness: int = setting(10, at_least=0)  # SGBM's uniqueness ratio, percent
     depth_max_m: float = setting(60.0, above=0, at_most=65.535)  # farther is invalid (65.535 m: the most a uint16 mm holds)
     # smaller disparities are invalid: SGBM's ~0.2 px error is 20 % there (about 20 m at 6 cm and fx = 320)
     depth_min_disparity_px: float = setting(1.0, above=0)

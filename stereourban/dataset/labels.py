@@ -120,7 +120,7 @@ class ArrivalRule:
     arrived_steps: list[int] = setting(factory=lambda: [6, 11], at_least=1, pair=True)  # time rule: an arrived target lies this many steps ahead
     far_steps: list[int] = setting(factory=lambda: [11, 50], at_least=1, pair=True)  # time rule: a not-arrived one this many (capped by the data)
     arrive_radius_m: float = setting(5.0, above=0)  # distance rule: arrived when a true waypoint of the next ``arrive_within`` comes this close
-    arrive_within: int = setting(5, at_least=1)
+    arrive_within: int = setting(5, at_least=1)  # distance rule: how many steps ahead arrive_radius_m is looked for
     target_steps: list[int] = setting(factory=lambda: [1, 50], at_least=1, pair=True)  # distance rule: the target's step ahead, uniform
 
     def min_future_steps(self) -> int:

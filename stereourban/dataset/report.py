@@ -112,9 +112,10 @@ def contact_sheet(shards_dir: str | Path, out_png: str | Path, n: int = 8, split
     return out_png
 
 
-def draw_row(row: dict) -> np.ndarray:
-    """The row's left view with its context positions, waypoints, sub-goal and tags drawn on it."""
-    img = decode_jpeg(row["left_jpeg"]).copy()
+def draw_row(row: dict, image: np.ndarray | None = None) -> np.ndarray:
+    """The row's left view (or ``image``, a frame near it) with its context positions, waypoints,
+    sub-goal and tags drawn on it."""
+    img = (decode_jpeg(row["left_jpeg"]) if image is None else image).copy()
     fx, fy, cx, cy = row["intrinsics"]
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
     pose = np.asarray(row["pose"], float).reshape(4, 4)

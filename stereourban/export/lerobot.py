@@ -28,7 +28,6 @@ start) does not keep.
 from __future__ import annotations
 
 import json
-from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -84,26 +83,22 @@ class _VideoFiles:
 
     def __init__(self, root: Path, key: str, fps: int, width: int, height: int):
         self.root, self.key, self.fps, self.size = root, key, fps, (width, height)
-        self.file_index, self.frames, self.container = -1, 0, None
+        self.file_index, self.writer = -1, None
         self._open()
 
+    @property
+    def frames(self) -> int:
+        return self.writer.count if self.writer is not None else 0
+
     def _open(self) -> None:
-        import av
+        from ..video.io import H264Writer
 
         self.close()
         self.file_index += 1
-        self.frames = 0
         self.path = self.root / "videos" / self.key / CHUNK / f"file-{self.file_index:03d}.mp4"
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.container = av.open(str(self.path), "w")
-        s = self.container.add_stream("libx264", rate=self.fps)
-        s.width, s.height = self.size
-        s.pix_fmt = "yuv420p"
-        s.time_base = Fraction(1, self.fps)
         # a keyframe every 2 frames: LeRobot decodes a few frames around each lookup
-        s.options = {"crf": "18", "preset": "veryfast", "g": "2", "bf": "0"}
-        s.codec_context.thread_count = 1
-        self.stream = s
+        self.writer = H264Writer(self.path, *self.size, self.fps, crf=18, gop=2, threads=1, options={"bf": "0"})
 
     def start_episode(self) -> tuple[int, float]:
         if self.path.exists() and self.path.stat().st_size > VIDEO_FILE_MB * 1e6:
@@ -111,21 +106,12 @@ class _VideoFiles:
         return self.file_index, self.frames / self.fps
 
     def write(self, rgb: np.ndarray) -> None:
-        import av
-
-        frame = av.VideoFrame.from_ndarray(rgb, format="rgb24")
-        frame.pts = self.frames
-        frame.time_base = Fraction(1, self.fps)
-        for p in self.stream.encode(frame):
-            self.container.mux(p)
-        self.frames += 1
+        self.writer.write(rgb)
 
     def close(self) -> None:
-        if self.container is not None:
-            for p in self.stream.encode():
-                self.container.mux(p)
-            self.container.close()
-            self.container = None
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
 
 
 def _features(rec: dict, W: int, H: int, N: int, Hh: int, fps: int) -> dict[str, Any]:

@@ -37,7 +37,7 @@ class ColmapSettings:
     overlap: int = setting(10, at_least=1)  # sequential matching: each frame with the next 10 (and their rig partners)
     min_inliers: int = setting(60, at_least=15)  # to register a frame (COLMAP's default 30 lets turns mis-register)
     max_speed_mps: float = setting(4.0, above=0)  # faster than this between frames is a mis-registration
-    threads: int = setting(2, at_least=1)
+    threads: int = setting(2, at_least=1)  # pycolmap's worker threads
 
 
 def _pick(times: np.ndarray, spans: list[list[float]], rate: float) -> list[int]:

@@ -45,7 +45,7 @@ class VOSettings:
     min_disparity_px: float = setting(1.0, above=0)  # stereo points nearer than f * B / this only
     pnp_reproj_px: float = setting(1.5, above=0)  # RANSAC inlier threshold
     min_inliers: int = setting(30, at_least=4)  # fewer PnP inliers: tracking lost, the segment ends
-    min_inlier_ratio: float = setting(0.3, at_least=0, at_most=1)
+    min_inlier_ratio: float = setting(0.3, at_least=0, at_most=1)  # PnP inliers of the tracked points below this: tracking lost
     keyframe_every: int = setting(3, at_least=1)  # frames between keyframes (at most); each keyframe runs the BA
     keyframe_min_tracked: int = setting(250, at_least=0)  # or when fewer tracks are left
     keyframe_max_translation_m: float = setting(0.4, above=0)  # or when the camera moved this far

@@ -25,8 +25,8 @@ from ..workspace import Workspace, file_sha256
 class RayResources:
     """What one task of a stage asks Ray for (``--executor ray``; ``[executor.ray.<stage>]``)."""
 
-    num_cpus: float = 1.0
-    num_gpus: float = 0.0
+    num_cpus: float = 1.0  # CPUs one task holds
+    num_gpus: float = 0.0  # GPUs one task holds (fractions share one)
     memory_gb: float = 0.0  # 0: no memory reservation
     max_retries: int = 1  # re-runs of a task whose worker died (an exception is never retried)
 

@@ -44,11 +44,11 @@ class DownloadConfig:
     # video_id -> yt-dlp format id tried before the default selection (rehydrate: the released ones)
     formats: dict[str, str] = field(default_factory=dict)
     rate_limit: str = ""  # e.g. "5M" (bytes/s); empty = unlimited
-    cookies_file: str = ""
-    proxy: str = ""
+    cookies_file: str = ""  # a Netscape cookies file for yt-dlp (private or age-gated videos)
+    proxy: str = ""  # an http(s) or socks proxy URL for yt-dlp
     retries: int = setting(3, at_least=1)  # attempts for transient errors (network, 5xx)
     backoff_s: float = setting(2.0, at_least=0)  # first retry delay, doubled each time
-    socket_timeout_s: float = setting(30.0, above=0)
+    socket_timeout_s: float = setting(30.0, above=0)  # a stalled connection fails after this
     link_local: bool = True  # hard-link local files when possible, else copy; never move
 
 STEREO_HINTS = re.compile(r"mesh|3d|stereo|\bvr\b|vr180|\d+s\b", re.I)

@@ -53,19 +53,19 @@ class Graph:
         table per stage with settings; with its executor and Ray tables' classes. ``module`` must
         publish all three under their names (workers unpickle configs by name)."""
         ray_cls = make_dataclass("RayConfig", [
-            ("address", str, field(default="")),  # "" starts a local Ray; "auto" joins a cluster; "ray://host:10001"
-            ("actors", int, setting(2, at_least=1)),  # actor pool of the model-backed stages: weights once an actor
+            ("address", str, field(default="", metadata={"doc": '"" starts a local Ray; "auto" joins a cluster; "ray://host:10001"'})),
+            ("actors", int, setting(2, at_least=1, doc="actor pool of the model-backed stages: weights loaded once an actor")),
             ("default", RayResources, field(default_factory=RayResources)),  # stages without a table
             *[(s.name, RayResources, field(default_factory=_copy(s.resources))) for s in self.stages]])
         ray_cls.__doc__ = "The Ray executor: cluster address, actor pool size, and per-stage task resources."
         executor_cls = make_dataclass("ExecutorConfig", [
-            ("jobs", int, setting(1, at_least=1)),  # worker processes of the local executor; 1 runs in-process
-            ("progress", bool, field(default=True)),  # progress bars on stderr
-            ("kind", str, setting("local", choices=EXECUTORS, what="executor")),  # local or ray (--executor)
+            ("jobs", int, setting(1, at_least=1, doc="worker processes of the local executor; 1 runs in-process (--jobs)")),
+            ("progress", bool, field(default=True, metadata={"doc": "progress bars on stderr (--quiet turns them off)"})),
+            ("kind", str, setting("local", choices=EXECUTORS, what="executor", doc="local or ray (--executor)")),
             ("ray", ray_cls, field(default_factory=ray_cls))])
         executor_cls.__doc__ = "How per-item stage work is run."
         cls = make_dataclass("PipelineConfig", [
-            ("name", str, field(default="default")),  # informational (shown by inspect)
+            ("name", str, field(default="default", metadata={"doc": "informational (shown by inspect)"})),
             ("executor", executor_cls, field(default_factory=executor_cls)),
             *[(s.name, s.settings, field(default_factory=s.settings)) for s in self.stages if s.settings]])
         cls.__doc__ = "Every stage's settings, one table per stage, and the executor's."

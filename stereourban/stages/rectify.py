@@ -53,8 +53,8 @@ class RectifyConfig:
     clip_s: float = setting(60.0, above=0)  # clip length
     min_clip_s: float = setting(10.0, above=0)  # a shorter remainder joins the previous clip; a shorter video is dropped
     rate_hz: float = setting(10.0, above=0)  # frames sampled per second for odometry (source frames nearest these times)
-    width: int = setting(640, at_least=16)
-    height: int = setting(480, at_least=16)
+    width: int = setting(640, at_least=16)  # rectified view size, pixels
+    height: int = setting(480, at_least=16)  # (see width)
     hfov_deg: float = setting(90.0, above=0, at_most=170)  # horizontal field of view of the pinhole views; square pixels, centred
     # rectified pairs: h264 (x264, rectified.mp4) or ffvhuff (lossless, fastest, rectified.avi)
     codec: str = setting("h264", choices=tuple(ClipFiles.VIDEOS), what="codec")

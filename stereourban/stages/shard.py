@@ -57,14 +57,14 @@ class ShardConfig(ArrivalRule, DepthSettings):
     up: str = setting("auto", choices=("auto", "camera"), what="up estimate")
     turn_deg: float = 20.0  # 'turn': the H-th waypoint this far off the heading
     detour_deg: float = 45.0  # 'detour': this much between the H-th waypoint and the target
-    jpeg_quality: int = setting(90, at_least=1, at_most=100)
+    jpeg_quality: int = setting(90, at_least=1, at_most=100)  # of the stored images
     depth: bool = True  # stereo depth maps (SGBM) of the N context frames
     tracks: bool = True  # point tracks over the context window
     track_grid: list[int] = setting(factory=lambda: [16, 12], at_least=1, size=2)  # columns, rows of the query grid
     # train, val, test by video (hashed)
     splits: list[float] = setting(factory=lambda: [0.8, 0.1, 0.1], at_least=0, size=3, rule=_some_share)
     val_videos: list[str] = field(default_factory=list)  # named videos go to val / test whatever the hash says
-    test_videos: list[str] = field(default_factory=list)
+    test_videos: list[str] = field(default_factory=list)  # (see val_videos)
     target_mb: float = setting(256.0, above=0)  # shard size
     row_group_rows: int = setting(16, at_least=1)  # rows per Parquet row group: a random read decodes one group
     compression_level: int = setting(3, at_least=1, at_most=22)  # zstd level

@@ -62,8 +62,9 @@ class H264Writer(VideoWriter):
     """x264 into an MP4."""
 
     def __init__(self, path: str | Path, width: int, height: int, fps: float, crf: int = 20,
-                 preset: str = "veryfast", faststart: bool = False, gop: int = 0, threads: int = 0):
-        opts = {"crf": str(crf), "preset": preset}
+                 preset: str = "veryfast", faststart: bool = False, gop: int = 0, threads: int = 0,
+                 options: dict[str, str] | None = None):
+        opts = {"crf": str(crf), "preset": preset, **(options or {})}
         if gop:
             opts["g"] = str(gop)  # keyframe interval (frames)
         if threads:
