@@ -248,10 +248,11 @@ def _report(ws: Workspace, sources: list[Source]) -> dict[str, Any]:
     return out
 
 
-def rehydrate(release_dir: str | Path, workspace: str | Path, jobs: int = 1, progress: bool = True,
-              executor: str = "local", echo=print) -> dict[str, Any]:
+def rehydrate(release_dir: str | Path, workspace: str | Path, jobs: int | None = None, progress: bool = True,
+              executor: str | None = None, echo=print) -> dict[str, Any]:
     """Rebuild ``workspace`` from the release in ``release_dir``; returns (and writes to
-    ``W/rehydrate.json``) the per-video report. Raises ReleaseError for a damaged or hostile
+    ``W/rehydrate.json``) the per-video report. ``jobs``: the release's config's ``executor.jobs``
+    unless given; ``executor``: local unless given (the release may come from a Ray cluster). Raises ReleaseError for a damaged or hostile
     release (nothing written), WorkspaceBusy when another process holds the workspace."""
     rel = load_release(release_dir)
     check_names(rel)
@@ -283,7 +284,8 @@ def _rehydrate(rel, ws: Workspace, release_dir, jobs: int, progress: bool, execu
             ok = {e.video_id for e in led.entries("verify") if e.status == DONE}
         todo = sources if stage in (download.STAGE, probe.STAGE, VERIFY) else [s for s in sources if s.video_id in ok]
         later = list(ORDER[ORDER.index(stage.name) + 1:])
-        summary = run_stage(stage, todo, ctx, later=later, jobs=jobs, progress=progress, executor=executor)
+        summary = run_stage(stage, todo, ctx, later=later, jobs=jobs or cfg.executor.jobs, progress=progress,
+                            executor=executor or "local")
         echo(summary.line())
         for item, reason in summary.failures:
             echo(f"  failed {item}: {reason}")

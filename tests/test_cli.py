@@ -96,6 +96,38 @@ def test_exit_zero_when_everything_is_done_or_deliberately_filtered(tmp_path, re
     r = cli("run", "--manifest", m, "--workspace", tmp_path / "ws", "--quiet", "--jobs", "2")
     assert r.returncode == 0, r.stderr
     assert "probe: 1 done, 1 filtered, 0 failed" in r.stderr
+    r = cli("probe", "--workspace", tmp_path / "ws", "--quiet")  # no --manifest: the workspace's own
+    assert r.returncode == 0 and "probe: 0 done, 0 filtered, 0 failed, 2 skipped" in r.stderr, r.stderr
+
+
+def test_every_command_speaks_one_vocabulary(tmp_path):
+    """One flag per concept across all commands: --out for what a command writes, --jobs for any
+    count of parallel workers, --eye-size and --fov-deg for the synthetic eye, --device optional
+    (auto unless told), --manifest optional on the stage commands."""
+    import typer
+    from typer.testing import CliRunner
+
+    from stereourban.cli import app
+
+    group = typer.main.get_command(app)
+    seen = {}
+    for name, cmd in group.commands.items():
+        for p in cmd.params:
+            opts = [o for o in p.opts if o.startswith("--")]
+            seen.setdefault(p.name, set()).update(opts[:1])
+            assert not {"--workers", "--actors", "--output", "--out-dir", "--eye", "--fov"} & set(opts[:1]), (name, opts)
+            if p.name in ("device",):
+                assert p.default is None, (name, "the device rule: auto unless a flag or the config says")
+            if p.name == "manifest" and name not in ("sample", "corpus"):
+                assert not p.required, (name, "stage commands default to W/manifest.csv")
+    assert seen["out"] == {"--out"} and seen["jobs"] == {"--jobs"} and seen["eye_size"] == {"--eye-size"}
+    assert seen["fov"] == {"--fov-deg"} and seen["workspace"] == {"--workspace"}
+    runner = CliRunner()
+    res = runner.invoke(app, ["report", "--workspace", str(tmp_path)])  # a folder no run wrote
+    assert res.exit_code == 2 and "is not a workspace (no ledger.sqlite)" in res.output
+    assert not (tmp_path / "report").exists()
+    res = runner.invoke(app, ["corpus", "--videos", "10", "--out", str(tmp_path / "c")])
+    assert res.exit_code == 2 and "--videos 10 makes corpus-004, corpus-005 the val split, but " in res.output
 
 
 def test_synth_command_renders_with_ground_truth(tmp_path):

@@ -156,6 +156,7 @@ def test_cli_train_citywalker_preset(shards, tmp_path):
     res = CliRunner().invoke(app, ["train", "--shards", str(shards), "--out", str(tmp_path / "cw"), "--config", str(cfg),
                                    "--max-steps", "3", "-q"])
     assert res.exit_code == 0, res.output
+    assert "validation l2_m" in res.output and f"checkpoint: {tmp_path / 'cw'}" in res.output  # the run's table
     model, meta = checkpoint.load(tmp_path / "cw")
     assert model.cfg.cls_only and not model.cfg.depth and not model.cfg.tracks
     bad = CliRunner().invoke(app, ["train", "--shards", str(shards), "--out", str(tmp_path / "x"), "--preset", "nope"])
