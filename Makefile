@@ -36,7 +36,7 @@ stages: $(STAMP)
 	$(BIN)/stereourban run --manifest $(MANIFEST) --workspace $(WORKSPACE) --config $(CONFIG) --jobs $(JOBS)
 	$(BIN)/stereourban inspect --workspace $(WORKSPACE)
 
-# The synthetic training corpus (README "Training corpus"): 18 walks rendered once (cached in
+# The synthetic training corpus (docs/policy.md, "Training corpus"): 18 walks rendered once (cached in
 # data/corpus-source), built like any footage into data/corpus; its shards: data/corpus/shards.
 corpus: $(STAMP)
 	$(BIN)/stereourban corpus --out data/corpus-source --manifest manifests/corpus.csv --jobs $(JOBS)
@@ -45,13 +45,13 @@ corpus: $(STAMP)
 
 # lerobot reads our LeRobot export in the tests. Its releases pin torch<2.11 (a multi-GB CUDA build
 # here), so it goes in without its dependencies beside torch 2.13 (CPU); what its dataset code
-# imports comes with the dev extra (datasets, accelerate). README "Release and exchange".
+# imports comes with the dev extra (datasets, accelerate). docs/formats/release.md.
 LEROBOT_STAMP := $(VENV)/.installed-lerobot
 $(LEROBOT_STAMP): $(RAY_STAMP)
 	$(BIN)/python -m pip install -q --no-deps -c requirements.lock lerobot==0.4.4
 	touch $(LEROBOT_STAMP)
 
-# the report's browser test drives Debian's Chromium through Playwright (README "Report"); it is
+# the report's browser test drives Debian's Chromium through Playwright (docs/report.md); it is
 # installed when missing and this can (root and apt-get), else that test is skipped with the reason
 BROWSER_STAMP := $(VENV)/.installed-chromium
 $(BROWSER_STAMP): $(STAMP)

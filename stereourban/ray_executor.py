@@ -7,7 +7,7 @@ with the Qwen2-VL scorer) run on a pool of ``executor.ray.actors`` actors instea
 worker loads the weights once and keeps them for every clip it scores. Only paths and small
 records cross the object store: a task gets its item id and the workspace path and reads
 and writes its files itself, so the workspace must be on storage every worker sees (a
-shared filesystem; see README "Run on a cluster"). Ray is an optional extra
+shared filesystem; see docs/cluster.md). Ray is an optional extra
 (`pip install stereourban[ray]`): nothing imports it unless this executor is asked for.
 """
 

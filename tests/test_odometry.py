@@ -334,7 +334,8 @@ def test_rolling_shutter_model_holds_the_labels_on_a_turning_walk_and_finds_the_
     """A 30 ms readout on a turning walk: the VO with the model (rolling_shutter_ms = 30) tracks
     closer to the ground truth than without it, and the readout estimated from the frames is 30 ms
     give or take 7."""
-    from stereourban.odometry.stereo_vo import VOSettings, estimate_readout
+    from stereourban.odometry.readout import estimate_readout
+    from stereourban.odometry.stereo_vo import VOSettings
 
     frames, K, times, gt = rolling_walk
     acc = {}

@@ -21,8 +21,9 @@ import numpy as np
 
 from ..config import setting
 from ..geometry.poses import invert_pose as _inv
-from ..video.image import match_brightness, track_lk as _lk
+from ..video.image import match_brightness, sharpness, track_lk as _lk
 from .ba import bundle_adjust, motion_at, refine_pose
+from .rolling_shutter import equirect_row_time, exp_twist, log_twist
 from .rig import RigFit, self_calibrate
 
 # LK pyramid levels above the image where the start is predicted: tracking from the constant-
@@ -81,49 +82,6 @@ class _Keyframe:
     twist: np.ndarray  # the camera's motion at the keyframe (rad/s, m/s, camera frame)
     tau: np.ndarray  # each observation's row time, seconds from the frame's pose
     new: tuple = ()  # (ids, left px, right px) of the stereo points triangulated here
-
-
-def equirect_row_time(K: np.ndarray):
-    """Readout fraction of each pixel of a pinhole view centred in a 180-degree equirect eye
-    (clips rectified before calib.json had its ``row_time`` grid): the source row is the latitude."""
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-
-    def frac(uv: np.ndarray) -> np.ndarray:
-        x, y = (uv[:, 0] - cx) / fx, (uv[:, 1] - cy) / fy
-        return np.arctan2(y, np.hypot(x, 1.0)) / np.pi
-
-    return frac
-
-
-def grid_row_time(grid: dict):
-    """Readout fraction at any pixel from calib.json's ``row_time`` grid (bilinear)."""
-    from scipy.interpolate import RegularGridInterpolator
-
-    f = RegularGridInterpolator((np.asarray(grid["y"], float), np.asarray(grid["x"], float)),
-                                np.asarray(grid["values"], float), bounds_error=False, fill_value=None)
-    return lambda uv: f(np.asarray(uv, float)[:, ::-1]) if len(uv) else np.zeros(0)
-
-
-def _log_twist(D: np.ndarray, dt: float) -> np.ndarray:
-    """(angular, linear) velocity of a small camera motion D = T_cw(t + dt) @ T_wc(t)."""
-    from scipy.spatial.transform import Rotation
-
-    return np.concatenate([Rotation.from_matrix(D[:3, :3]).as_rotvec(), D[:3, 3]]) / dt
-
-
-def _exp_twist(twist: np.ndarray, dt: float) -> np.ndarray:
-    Rd, td = motion_at(twist[None], np.array([dt]))
-    out = np.eye(4)
-    out[:3, :3], out[:3, 3] = Rd[0], td[0]
-    return out
-
-
-def sharpness(img: np.ndarray) -> float:
-    """Variance of the Laplacian over the image's variance, at half size: falls with motion blur,
-    not with an exposure or gain change."""
-    small = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
-    lap_sd, img_sd = cv2.meanStdDev(cv2.Laplacian(small, cv2.CV_32F))[1], cv2.meanStdDev(small)[1]
-    return float(lap_sd[0, 0]) ** 2 / max(float(img_sd[0, 0]) ** 2, 1.0)
 
 
 class StereoVO:
@@ -291,8 +249,8 @@ class StereoVO:
         tau = self._tau(img)
         t_prev, T_prev = self.history[-1]
         dt = max(t - t_prev, 1e-6)
-        T_cw, err = refine_pose(self.K, T_cw, obj, img, lambda T: motion_at(_log_twist(T @ _inv(T_prev), dt), tau))
-        self.twist = _log_twist(T_cw @ _inv(T_prev), dt)
+        T_cw, err = refine_pose(self.K, T_cw, obj, img, lambda T: motion_at(log_twist(T @ _inv(T_prev), dt), tau))
+        self.twist = log_twist(T_cw @ _inv(T_prev), dt)
         return T_cw, err
 
     def _step_twist(self) -> None:
@@ -302,7 +260,7 @@ class StereoVO:
         if self.readout <= 0 or len(self.history) < 3 or len(self.kf_of_frame) - 1 != kf.frame:
             return
         (t0, T0), _, (t2, T2) = self.history[-3:]
-        kf.twist = _log_twist(T2 @ _inv(T0), max(t2 - t0, 1e-6))
+        kf.twist = log_twist(T2 @ _inv(T0), max(t2 - t0, 1e-6))
         self._place_new(kf)
 
     def _place_new(self, kf: _Keyframe) -> None:
@@ -336,7 +294,7 @@ class StereoVO:
         if abs(float(left.mean()) / max(float(prev.mean()), 1.0) - 1) > 0.02:  # an exposure step: LK wants constancy
             prev = match_brightness(prev, left)
         t_prev = self.history[-1][0]
-        guess = _exp_twist(self.twist, t - t_prev) @ self.last_T_cw  # constant velocity
+        guess = exp_twist(self.twist, t - t_prev) @ self.last_T_cw  # constant velocity
         uv, ok = _lk(prev, left, self.track_uv, guess=self._predict(guess), levels=LEVELS_TRACK, win=self.s.lk_window)
         ids, uv = self.track_ids[ok], uv[ok]
         if len(ids) < self.s.min_inliers:
@@ -360,7 +318,7 @@ class StereoVO:
         else:
             proj = cv2.projectPoints(obj[inl], rvec, tvec, self.K, None)[0].reshape(-1, 2)
             err = np.linalg.norm(proj - img[inl], axis=1)
-            self.twist = _log_twist(T_cw @ _inv(self.last_T_cw), max(t - t_prev, 1e-6))
+            self.twist = log_twist(T_cw @ _inv(self.last_T_cw), max(t - t_prev, 1e-6))
         reproj = float(np.median(err))
         self.last_T_cw = T_cw
         self.history = (self.history + [(t, T_cw)])[-3:]
@@ -404,45 +362,3 @@ class StereoVO:
         for k, rel in zip(self.kf_of_frame, self.rel):
             out.append(_inv(rel @ self.keyframes[k].T_cw))
         return np.array(out).reshape(-1, 4, 4)
-
-
-READOUT_CANDIDATES_MS = (0.0, 10.0, 20.0, 30.0, 40.0, 50.0)
-
-
-def estimate_readout(frames: list, K: np.ndarray, baseline_m: float, settings: VOSettings, row_time=None,
-                     candidates_ms: tuple[float, ...] = READOUT_CANDIDATES_MS, min_gain: float = 0.03) -> dict:
-    """The sensor's readout from the footage: ``frames`` [(t, left, right), ...] (a few seconds
-    with some turning) tracked once per candidate readout; the readout whose model leaves the
-    smallest mean PnP reprojection error wins, refined by a parabola through its neighbours. A
-    readout must beat the global shutter's error by ``min_gain`` (3 %) to count: a straight walk
-    barely shows a rolling shutter (it is the turning that skews rows), and noise alone moves the
-    curve by 1-2 %. (On our renders: 26.8 ms for a 30 ms readout on a turn, a 15 % gain; 0 for a
-    global shutter.) Returns the estimate (ms), the gain and each candidate's error (px)."""
-    from dataclasses import replace
-
-    errors = []
-    for ms in candidates_ms:
-        vo = StereoVO(K, baseline_m, replace(settings, rolling_shutter_ms=float(ms)), row_time=row_time)
-        e = []
-        for t, left, right in frames:
-            res = vo.process(left, right, t)
-            if res.ok and len(vo.kf_of_frame) > 1:
-                e.append(res.reproj_px)
-            elif not res.ok and not res.skipped:
-                break
-        errors.append(float(np.mean(e)) if len(e) >= 5 else float("inf"))
-    k = int(np.argmin(errors))
-    est = float(candidates_ms[k])
-    if 0 < k < len(errors) - 1 and np.isfinite(errors[k - 1]) and np.isfinite(errors[k + 1]):
-        a, b, c = errors[k - 1], errors[k], errors[k + 1]
-        curve = a - 2 * b + c
-        if curve > 0:
-            step = (candidates_ms[k + 1] - candidates_ms[k - 1]) / 2
-            est += step * 0.5 * (a - c) / curve
-    gain = 1 - errors[k] / errors[0] if candidates_ms[0] == 0 and np.isfinite(errors[0]) else float("nan")
-    evidence = not (gain < min_gain)  # nan (no global-shutter run to compare with): take the minimum
-    return {"rolling_shutter_ms": round(max(est, 0.0), 1) if evidence else 0.0, "frames": len(frames),
-            "gain_over_global_shutter_pct": round(100 * gain, 2),
-            "evidence": "the model's error falls with this readout" if evidence else
-            f"none: the best readout ({est:.0f} ms) lowers the error by {100 * gain:.1f} % only (< {100 * min_gain:g} %)",
-            "reproj_px_by_candidate_ms": {f"{m:g}": round(e, 4) for m, e in zip(candidates_ms, errors)}}

@@ -41,7 +41,7 @@ class PolicyConfig:
     pos_scale_m: float = 5.0
     # none (the paper: the head gives the waypoints), or velocity: the head gives a correction to
     # constant velocity (k times the last context step), which a small model on a CPU budget
-    # otherwise spends most of its steps learning (README "Training recipe")
+    # otherwise spends most of its steps learning (docs/policy.md, "Training recipe")
     prior: str = "none"
     depth_width: int = 0  # depth tokens from maps max-pooled to this width (0: as the shards give them)
 

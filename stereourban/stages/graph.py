@@ -74,7 +74,7 @@ class Graph:
         return cls, executor_cls, ray_cls
 
     def diagram(self) -> str:
-        """The graph as text (README "Architecture" shows it; a test keeps the two equal)."""
+        """The graph as text (docs/architecture.md shows it; a test keeps the two equal)."""
         return "\n".join(f"{s.upstream or 'manifest':>8} ─► {s.name:<8} [{s.kind:<5}] ─► {s.outputs}"
                          for s in self.stages)
 

@@ -38,7 +38,9 @@ from ..filters.decision import FilterDecision
 from ..geometry.poses import write_tum
 from ..odometry.colmap_sfm import ColmapSettings
 from ..odometry.rig import combine, rotation_fields
-from ..odometry.stereo_vo import StereoVO, VOSettings, estimate_readout, grid_row_time
+from ..odometry.readout import estimate_readout
+from ..odometry.rolling_shutter import grid_row_time
+from ..odometry.stereo_vo import StereoVO, VOSettings
 from ..workspace import atomic_write_text
 from .base import Filtered, Outcome, Stage, StageContext, Task, show
 

@@ -1,4 +1,4 @@
-"""The synthetic training corpus that ``make corpus`` builds (README "Training corpus"): many
+"""The synthetic training corpus that ``make corpus`` builds (docs/policy.md, "Training corpus"): many
 walks over varied streets, rendered small and run through the whole pipeline like any footage.
 
 Each walk draws, from its own seed: the street's width, a right or a left turn into a side
@@ -31,8 +31,8 @@ class CorpusConfig:
     val_videos: int = 2  # the videos just before the test ones
     test_videos: int = 4  # the last ones: held out
     seconds: float = 50.0  # per walk: at 1 Hz a row needs 4 s of context and 11 s of future
-    fps: float = 10.0  # the label rate is 1 Hz; VO tracks a walk at 10 fps (README "Training corpus")
-    eye: int = 480  # square eyes, px: at 384 the VO's scale error passed 1 % (README "Training corpus")
+    fps: float = 10.0  # the label rate is 1 Hz; VO tracks a walk at 10 fps (docs/policy.md, "Training corpus")
+    eye: int = 480  # square eyes, px: at 384 the VO's scale error passed 1 % (docs/policy.md, "Training corpus")
     seed: int = 0
 
     def names(self) -> list[str]:

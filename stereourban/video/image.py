@@ -38,3 +38,11 @@ def track_lk(a: np.ndarray, b: np.ndarray, pts: np.ndarray, guess: np.ndarray | 
         back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, None, **kw)
     ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - p).reshape(-1, 2), axis=1) < fb_px)
     return nxt.reshape(-1, 2), ok
+
+
+def sharpness(img: np.ndarray) -> float:
+    """Variance of the Laplacian over the image's variance, at half size: falls with motion blur,
+    not with an exposure or gain change."""
+    small = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    lap_sd, img_sd = cv2.meanStdDev(cv2.Laplacian(small, cv2.CV_32F))[1], cv2.meanStdDev(small)[1]
+    return float(lap_sd[0, 0]) ** 2 / max(float(img_sd[0, 0]) ** 2, 1.0)
