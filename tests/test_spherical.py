@@ -55,3 +55,16 @@ def test_non_mp4_and_garbage_have_no_metadata(tmp_path):
     g = tmp_path / "g.bin"
     g.write_bytes(b"\x00\x00\x00\x10moov" + b"\xff" * 7)  # a box claiming more bytes than exist
     assert spherical.read(g) == spherical.SphericalInfo(None, None, None)
+
+
+def test_one_stereo_mode_table_for_every_container(tmp_path):
+    from stereourban.synth.webm import write_webm
+    from stereourban.video import matroska, stereo_modes
+
+    # the RFC's st3d numbers, Matroska's StereoMode, FFmpeg's AVStereo3DType
+    assert stereo_modes.ST3D == {0: "mono", 1: "tb", 2: "sbs", 3: "custom", 4: "rl"}
+    assert stereo_modes.MATROSKA == {0: "mono", 1: "sbs", 2: "bt", 3: "tb", 11: "rl", 15: "custom"}
+    for layout, code in stereo_modes.MATROSKA_CODE.items():  # what the muxer writes, the reader reads back
+        p = tmp_path / f"{layout}.webm"
+        write_webm(p, [], 64, 32, 10.0, code)
+        assert matroska.read_projection(p).stereo == layout

@@ -13,9 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..video import stereo_modes
+
 CODECS = {"h264": "libx264", "hevc": "libx265", "av1": "libsvtav1", "vp9": "libvpx-vp9"}
 WEBM_CODEC_IDS = {"vp9": "V_VP9", "av1": "V_AV1"}
-MATROSKA_STEREO = {"sbs": 1, "dup": 1, "tb": 3, "rl": 11, "mono": 0}
 
 
 def codec_options(codec: str, crf: int, gop: int, bitrate_kbps: int = 0, stream: bool = False) -> dict[str, str]:
@@ -96,7 +97,7 @@ class SourceWriter:
 
         self._take(self.ctx.encode(None))
         self.packets.sort(key=lambda p: p[0])
-        write_webm(self.path, self.packets, self.width, self.height, self.fps, MATROSKA_STEREO.get(stereo),
+        write_webm(self.path, self.packets, self.width, self.height, self.fps, stereo_modes.MATROSKA_CODE.get(stereo),
                    projection, WEBM_CODEC_IDS[self.codec])
 
 

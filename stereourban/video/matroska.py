@@ -21,6 +21,8 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
+from . import stereo_modes
+
 EBML, SEGMENT, SEEKHEAD, SEEK, SEEKID, SEEKPOS = 0x1A45DFA3, 0x18538067, 0x114D9B74, 0x4DBB, 0x53AB, 0x53AC
 INFO, TIMESCALE, DURATION, MUXAPP, WRITEAPP = 0x1549A966, 0x2AD7B1, 0x4489, 0x4D80, 0x5741
 TRACKS, TRACKENTRY, TRACKNUMBER, TRACKUID, TRACKTYPE, CODECID = 0x1654AE6B, 0xAE, 0xD7, 0x73C5, 0x83, 0x86
@@ -33,7 +35,7 @@ DOCTYPE, VOID, CRC32 = 0x4282, 0xEC, 0xBF
 # BlockGroup, EncryptedBlock, Void, CRC-32; any other id ends an unknown-size Cluster
 CLUSTER_CHILDREN = {TIMESTAMP, 0x5854, 0xA7, 0xAB, SIMPLEBLOCK, 0xA0, 0xAF, VOID, CRC32}
 
-STEREO_MODES = {0: "mono", 1: "sbs", 2: "bt", 3: "tb", 11: "rl", 15: "custom"}
+STEREO_MODES = stereo_modes.MATROSKA  # StereoMode -> layout
 PROJECTION_TYPES = {0: "rectangular", 1: "equirect", 2: "cubemap", 3: "mesh"}
 MAX_READ = 16 << 20  # the most one header element (Tracks, SeekHead) may make us read
 MAX_STEPS = 200_000  # elements stepped over before giving up on finding Tracks

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from . import mesh as meshmod
+from . import stereo_modes
 from .content import NoLayout, detect_layout, image_circles, split_eyes, stereo_evidence
 from .eyes import eye_rects, mesh_eyes, read_metadata
 from .matroska import MatroskaError
@@ -78,7 +79,7 @@ def _side_data_metadata(frame) -> dict[str, Any]:
         raw = bytes(value)
         if name == "STEREO3D" and len(raw) >= 8:
             typ, flags = struct.unpack("<ii", raw[:8])
-            mode = {0: "mono", 1: "sbs", 2: "tb"}.get(typ)
+            mode = stereo_modes.AVSTEREO3D.get(typ)
             if mode == "sbs" and flags & 1:
                 mode = "rl"
             out["stereo"] = mode or f"unsupported(type {typ})"

@@ -25,10 +25,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..workspace import atomic_write_bytes
+from . import stereo_modes
 
 CONTAINERS = {b"moov", b"trak", b"mdia", b"minf", b"stbl", b"sv3d", b"proj", b"edts", b"udta", b"dinf"}
 VISUAL_ENTRIES = {b"avc1", b"avc3", b"hvc1", b"hev1", b"vp09", b"av01", b"mp4v"}
-STEREO_MODES = {0: "mono", 1: "tb", 2: "sbs", 3: "custom", 4: "rl"}
+STEREO_MODES = stereo_modes.ST3D  # st3d byte -> layout
 V1_UUID = bytes.fromhex("ffcc8263f8554a938814587a02521fdd")
 V1_STEREO = {"mono": "mono", "left-right": "sbs", "top-bottom": "tb"}
 MAX_XML = 64 << 10  # a V1 document is a few hundred bytes
@@ -262,7 +263,7 @@ def build_boxes(stereo: str, bounds: tuple[float, float, float, float] | None = 
                 yaw_pitch_roll: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> bytes:
     """st3d + sv3d boxes as Google's injector writes them: an ``equi`` projection with ``bounds``,
     or an ``mshp`` one with the payload ``mesh`` (video/mesh.py ``encode_mshp``)."""
-    mode = {v: k for k, v in STEREO_MODES.items()}[stereo]
+    mode = stereo_modes.ST3D_CODE[stereo]
     st3d = _full_box(b"st3d", bytes([mode]))
     svhd = _full_box(b"svhd", b"StereoUrban synthetic renderer\0")
     prhd = _full_box(b"prhd", struct.pack(">iii", *(int(round(v * 65536)) for v in yaw_pitch_roll)))
