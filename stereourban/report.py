@@ -26,7 +26,6 @@ run without changes writes nothing.
 from __future__ import annotations
 
 import hashlib
-import html
 import json
 import os
 import time
@@ -41,7 +40,7 @@ from .report_figures import (DEPTH_RANGE_M, THUMB_W, depth_colour, filter_png, o
                              rectify_png, thumb, trajectory_png)
 from .workspace import Workspace, atomic_write_bytes, read_json
 
-REPORT_VERSION = 1  # part of every page's key: a new layout rebuilds every page
+REPORT_VERSION = 2  # part of every page's key: a new layout rebuilds every page (2: Jinja2 templates)
 STATE = "_state.json"
 
 
@@ -72,42 +71,16 @@ def _key(*parts: Any) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
-def _e(x: Any) -> str:
-    return html.escape(str(x), quote=True)
+TEMPLATES = Path(__file__).parent / "templates" / "report"
 
 
-CSS = """
-body{font:14px/1.4 system-ui,sans-serif;margin:1.5em;color:#222;background:#fafafa}
-h1,h2{font-weight:600}table{border-collapse:collapse;background:#fff}
-th,td{border:1px solid #ddd;padding:4px 6px;vertical-align:top;text-align:left}
-th{background:#f0f0f0;cursor:pointer;user-select:none}tr.clip td:first-child{padding-left:1.5em}
-.done{color:#1a7f37}.filtered{color:#9a6700}.failed{color:#cf222e;font-weight:600}.pending,.upstream{color:#999}
-.reason{display:block;font-size:12px;color:#555;max-width:22em}
-.totals span{display:inline-block;margin-right:2em}.figs img,.figs video{max-width:100%;margin:.5em 0}
-.grid{display:grid;grid-template-columns:repeat(auto-fit,minmax(420px,1fr));gap:1em}
-.card{background:#fff;border:1px solid #ddd;padding:.8em}
-"""
+def _render(template: str, depth: int = 0, **context: Any) -> str:
+    """A page from its Jinja2 template (autoescaped: every value from a file or the ledger is text)."""
+    import jinja2
 
-JS = """
-function sortBy(th){const t=th.closest('table'),i=[...th.parentNode.children].indexOf(th);
- const groups=[];let g=null;for(const r of t.tBodies[0].rows){if(r.classList.contains('video')){g=[r];groups.push(g)}else if(g){g.push(r)}}
- const dir=th.dataset.dir==='asc'?-1:1;th.dataset.dir=dir>0?'asc':'desc';
- const val=r=>{const c=r.children[i];const v=c?c.dataset.v??c.textContent:'';const n=parseFloat(v);return isNaN(n)?v:n};
- groups.sort((a,b)=>{const x=val(a[0]),y=val(b[0]);return (x>y?1:x<y?-1:0)*dir});
- for(const grp of groups)for(const r of grp)t.tBodies[0].appendChild(r)}
-function applyFilter(){const st=document.getElementById('status').value,sc=document.getElementById('scenario').value;
- for(const r of document.querySelectorAll('#items tbody tr')){const s=(r.dataset.status||'').split(' '),c=(r.dataset.scenarios||'').split(' ');
-  r.style.display=((!st||s.includes(st))&&(!sc||c.includes(sc)))?'':'none'}}
-document.addEventListener('DOMContentLoaded',()=>{for(const th of document.querySelectorAll('th'))th.addEventListener('click',()=>sortBy(th));
- for(const id of ['status','scenario']){const e=document.getElementById(id);if(e)e.addEventListener('change',applyFilter)}});
-"""
-
-
-def _page(title: str, body: str, depth: int) -> str:
-    up = "../" * depth
-    return (f"<!doctype html><html lang=en><head><meta charset=utf-8><title>{_e(title)}</title>"
-            f"<link rel=stylesheet href='{up}assets/style.css'><script src='{up}assets/report.js' defer></script>"
-            f"</head><body>{body}</body></html>\n")
+    env = _render.env = getattr(_render, "env", None) or jinja2.Environment(
+        loader=jinja2.FileSystemLoader(TEMPLATES), autoescape=True, undefined=jinja2.StrictUndefined)
+    return env.get_template(template).render(up="../" * depth, **context) + "\n"
 
 
 # --- clip pages -----------------------------------------------------------------------------
@@ -122,8 +95,8 @@ def _rows(ws: Workspace, clip_id: str) -> list[dict[str, Any]]:
     return sorted(pq.read_table(p, columns=cols).to_pylist(), key=lambda r: r["timestamp_s"])
 
 
-def _link(out_file: Path, target: Path, text: str) -> str:
-    return f"<a href='{_e(os.path.relpath(target, out_file.parent))}'>{_e(text)}</a>"
+def _href(out_file: Path, target: Path) -> str:
+    return os.path.relpath(target, out_file.parent)
 
 
 def build_clip(ws: Workspace, clip: dict[str, Any], out: Path) -> dict[str, Any]:
@@ -136,41 +109,27 @@ def build_clip(ws: Workspace, clip: dict[str, Any], out: Path) -> dict[str, Any]
     decision = read_json(ws.filter_result(cid)) if ws.filter_result(cid).is_file() else {}
     rows = _rows(ws, cid)
     odo = (clip["stages"].get("odometry") or {}).get("figures") or {}
-    media: list[str] = []
+    overlay = None
     if rows:
         video, duration = overlay_video(rows, cdir, d / "overlay.mp4")
         _write(d / "overlay.mp4", video)
-        lo, hi = DEPTH_RANGE_M
-        media.append(f"<div class=card><h2>Labels at {len(rows)} rows</h2><video id=overlay controls muted "
-                     f"preload=auto src='overlay.mp4' data-duration='{duration:.3f}'></video><p>the clip at its "
-                     "own rate, each frame with the labels of the nearest row: green: future waypoints on the "
-                     "ground, blue: context positions, red: the sub-goal (a star when arrived); right: that row's "
-                     f"depth on a fixed log scale, {lo:g} m (red) to {hi:g} m (blue), black: no depth</p></div>")
+        overlay = {"rows": len(rows), "duration": duration, "near": DEPTH_RANGE_M[0], "far": DEPTH_RANGE_M[1]}
+    pictures = []
     for name, picture in (("trajectory.png", trajectory_png(ws, cid, odo)), ("filter.png", filter_png(decision)),
                           ("rectify.png", rectify_png(cdir, calib) if calib else None),
                           ("thumb.jpg", thumb(rows, cdir))):
         if picture is not None:
             _write(d / name, picture)
             if name != "thumb.jpg":
-                media.append(f"<div class=card><img src='{name}' alt='{name}'></div>")
-    if (cdir / "preview.png").is_file():
-        media.append(f"<div class=card><h2>Epipolar lines</h2><img src='{_e(os.path.relpath(cdir / 'preview.png', d))}'"
-                     " alt='rectified pair with horizontal lines'></div>")
+                pictures.append(name)
     files = [p for p in [cdir / "calib.json", cdir / "frames.json", ws.filter_result(cid), *ws.trajectories(cid),
                          ws.quality_path(cid), ws.rig_path(cid), ws.part_path(cid)] if p.is_file()]
-    rig = clip.get("rig") or {}
-    rig_line = (f"<p>rig from the walk: {_e(rig.get('status'))} ({_e(rig.get('why'))}); yaw {_e(rig.get('yaw_deg'))} "
-                f"+- {_e(rig.get('yaw_sigma_deg'))} deg after rectify's fit; scale known to "
-                f"{_e(rig.get('scale_sigma_pct'))} % (one sigma)</p>") if rig else ""
-    stages = "".join(f"<tr><td>{_e(n)}</td><td class={_e(s['status'])}>{_e(s['status'])}</td>"
-                     f"<td>{_e(s.get('reason', ''))}</td></tr>" for n, s in clip["stages"].items())
-    body = (f"<p><a href='../../index.html'>all videos</a></p><h1>{_e(cid)}</h1>"
-            f"<table><tr><th>stage</th><th>status</th><th>reason</th></tr>{stages}</table>"
-            f"<p>lens rotation (x, y, z): {_e((calib.get('misalignment') or {}).get('euler_xyz_deg'))} deg; "
-            f"residual |dy| p90 {_e((calib.get('residual_dy_px') or {}).get('p90'))} px</p>{rig_line}"
-            f"<div class='grid figs'>{''.join(media)}</div><h2>Files</h2><ul>"
-            + "".join(f"<li>{_link(d / 'index.html', p, ws.relative(p))}</li>" for p in files) + "</ul>")
-    _write(d / "index.html", _page(cid, body, 2))
+    preview = _href(d / "index.html", cdir / "preview.png") if (cdir / "preview.png").is_file() else None
+    _write(d / "index.html", _render(
+        "clip.html", 2, title=cid, clip_id=cid, stages=list(clip["stages"].items()),
+        rotation=(calib.get("misalignment") or {}).get("euler_xyz_deg"),
+        dy_p90=(calib.get("residual_dy_px") or {}).get("p90"), rig=clip.get("rig") or None, overlay=overlay,
+        pictures=pictures, preview=preview, files=[(_href(d / "index.html", p), ws.relative(p)) for p in files]))
     return {"thumb": (d / "thumb.jpg").is_file(), "rows": len(rows)}
 
 
@@ -196,11 +155,10 @@ def _shards_page(ws: Workspace, out: Path) -> bool:
         rec = read_dataset(ws.shards_dir())
         files = shard_files(ws.shards_dir())
     except (FileNotFoundError, ValueError) as e:
-        return _write(out / "shards.html", _page("shards", f"<p><a href='index.html'>all videos</a></p>"
-                                                 f"<h1>Shards</h1><p>{_e(e)}</p>", 0))
+        return _write(out / "shards.html", _render("shards.html", title="shards", error=str(e)))
     t = pa.concat_tables([pq.read_table(f, columns=["split", "future_xy", "arrived", "scenarios"]) for f in files]) \
         if files else None
-    figs = ""
+    arrival: list[tuple[str, float]] = []
     if t is not None and t.num_rows:
         split = np.asarray(t["split"].to_pylist())
         fut = np.asarray(t["future_xy"].to_pylist(), float).reshape(t.num_rows, -1, 2)
@@ -220,16 +178,12 @@ def _shards_page(ws: Workspace, out: Path) -> bool:
         axs[2].hist(turn, bins=36, range=(-90, 90), color="#8250df")
         axs[2].set_title("turn angle of the last waypoint (deg)")
         _write(out / "shards.png", png(fig))
-        arr = {s: float(np.mean(np.asarray(t["arrived"].to_pylist())[split == s])) for s in present}
-        figs = ("<img src='shards.png' alt='label distributions'><p>arrival share: "
-                + ", ".join(f"{s} {v:.0%}" for s, v in arr.items()) + "</p>")
-    vids = "".join(f"<tr><td>{_e(s)}</td><td>{rec.get('counts', {}).get(s, 0)}</td><td>"
-                   + _e(", ".join(v["video_id"] for v in rec.get("sources", []) if v["split"] == s)) + "</td></tr>"
-                   for s in SPLITS)
-    body = (f"<p><a href='index.html'>all videos</a></p><h1>Shards: {_e(rec.get('name', ''))}</h1>{figs}"
-            f"<h2>Splits</h2><table><tr><th>split</th><th>rows</th><th>videos</th></tr>{vids}</table>"
-            f"<p>{_link(out / 'shards.html', ws.shards_dir() / '_dataset.json', 'dataset record')}</p>")
-    return _write(out / "shards.html", _page("shards", body, 0))
+        arrival = [(s, float(np.mean(np.asarray(t["arrived"].to_pylist())[split == s]))) for s in present]
+    splits = [(s, rec.get("counts", {}).get(s, 0), ", ".join(v["video_id"] for v in rec.get("sources", []) if v["split"] == s))
+              for s in SPLITS]
+    return _write(out / "shards.html", _render("shards.html", title="shards", error=None, name=rec.get("name", ""),
+                                               arrival=arrival, splits=splits,
+                                               record=_href(out / "shards.html", ws.shards_dir() / "_dataset.json")))
 
 
 # --- index ----------------------------------------------------------------------------------
@@ -262,22 +216,11 @@ def _index(ws: Workspace, rep: dict[str, Any], stages: list, out: Path) -> bool:
 
     tot = _totals(ws, rep)
     names = [s.name for s in stages]
-    head = ("<tr><th>item</th><th>thumbnail</th>" + "".join(f"<th>{_e(n)}</th>" for n in names)
-            + "<th>duration s</th><th>kept s</th><th>speed m/s</th><th>path m</th><th>VO inliers</th><th>rows</th>"
-            "<th>scenarios</th></tr>")
-    body_rows = []
 
-    def cells(item: dict[str, Any]) -> str:
-        out_cells = ""
-        for n in names:
-            s = item["stages"].get(n)
-            if s is None:
-                out_cells += "<td></td>"
-                continue
-            reason = f"<span class=reason>{_e(s.get('reason', ''))}</span>" if s.get("reason") else ""
-            out_cells += f"<td class={_e(s['status'])} data-v='{_e(s['status'])}'>{_e(s['status'])}{reason}</td>"
-        return out_cells
+    def cells(item: dict[str, Any]) -> list[dict[str, Any] | None]:
+        return [item["stages"].get(n) for n in names]
 
+    items = []
     for v in rep["videos"]:
         vid = v["video_id"]
         probe = read_json(ws.probe_path(vid)) if ws.probe_path(vid).is_file() else {}
@@ -286,40 +229,30 @@ def _index(ws: Workspace, rep: dict[str, Any], stages: list, out: Path) -> bool:
         for c in v["clips"]:
             for k, n in (_fig(c["stages"].get("shard"), "scenarios", {}) or {}).items():
                 mix_all[k] = mix_all.get(k, 0) + n
-        body_rows.append(
-            f"<tr class=video data-status='{_e(' '.join(sorted(statuses)))}' data-scenarios='{_e(' '.join(mix_all))}'>"
-            f"<td><b>{_e(vid)}</b><br><small>{_e(v.get('url', ''))}</small></td><td></td>{cells(v)}"
-            f"<td>{probe.get('duration_s', '')}</td><td></td><td></td><td></td><td></td>"
-            f"<td>{sum(_fig(c['stages'].get('shard'), 'rows', 0) or 0 for c in v['clips'])}</td>"
-            f"<td>{_e(', '.join(f'{k} {n}' for k, n in mix_all.items()))}</td></tr>")
+        rows = sum(_fig(c["stages"].get("shard"), "rows", 0) or 0 for c in v["clips"])
+        items.append({"kind": "video", "id": vid, "url": v.get("url", ""), "status": " ".join(sorted(statuses)),
+                      "scenarios": " ".join(mix_all), "thumb": False, "cells": cells(v),
+                      "figures": [probe.get("duration_s", ""), "", "", "", "", rows],
+                      "mix": ", ".join(f"{k} {n}" for k, n in mix_all.items())})
         for c in v["clips"]:
-            cid = c["clip_id"]
-            st = c["stages"]
-            small = out / "clips" / cid / "thumb.jpg"
-            img = f"<img src='clips/{_e(cid)}/thumb.jpg' width={THUMB_W} alt=''>" if small.is_file() else ""
-            odo = _fig(st.get("odometry"), "median_inliers", "")
+            cid, st = c["clip_id"], c["stages"]
             mix = _fig(st.get("shard"), "scenarios", {}) or {}
             rect = (st.get("rectify") or {}).get("figures") or {}
-            dur = round(rect["end_s"] - rect["start_s"], 2) if "end_s" in rect else ""
-            cst = {s["status"] for s in st.values()}
-            body_rows.append(
-                f"<tr class=clip data-status='{_e(' '.join(sorted(cst)))}' data-scenarios='{_e(' '.join(mix))}'>"
-                f"<td><a href='clips/{_e(cid)}/index.html'>{_e(cid)}</a></td><td>{img}</td>{cells(c)}"
-                f"<td>{dur}</td><td>{_fig(st.get('filter'), 'kept_s')}</td><td>{_fig(st.get('filter'), 'speed_mps')}</td>"
-                f"<td>{_fig(st.get('odometry'), 'length_m')}</td><td>{odo}</td><td>{_fig(st.get('shard'), 'rows')}</td>"
-                f"<td>{_e(', '.join(f'{k} {n}' for k, n in mix.items()))}</td></tr>")
-    stage_time = ", ".join(f"{n} {tot['stage_seconds'].get(n, 0):.1f} s" for n in names)
-    status_opts = "".join(f"<option>{s}</option>" for s in ("done", "filtered", "failed", "pending", "upstream"))
-    scen_opts = "".join(f"<option>{s}</option>" for s in SCENARIOS)
-    body = (f"<h1>StereoUrban report: {_e(ws.root.name)}</h1><p class=totals>"
-            f"<span>hours in <b>{tot['hours_in']:.3f}</b></span><span>hours kept <b>{tot['hours_kept']:.3f}</b></span>"
-            f"<span>rows <b>{tot['rows']}</b></span><span>videos <b>{len(rep['videos'])}</b></span>"
-            f"<span>clips <b>{sum(len(v['clips']) for v in rep['videos'])}</b></span></p>"
-            f"<p>time per stage (summed over items): {_e(stage_time)}</p><p><a href='shards.html'>shards</a></p>"
-            f"<p>status <select id=status><option value=''>any</option>{status_opts}</select> scenario "
-            f"<select id=scenario><option value=''>any</option>{scen_opts}</select></p>"
-            f"<table id=items><thead>{head}</thead><tbody>{''.join(body_rows)}</tbody></table>")
-    return _write(out / "index.html", _page("StereoUrban report", body, 0))
+            items.append({
+                "kind": "clip", "id": cid, "status": " ".join(sorted({s["status"] for s in st.values()})),
+                "scenarios": " ".join(mix), "thumb": (out / "clips" / cid / "thumb.jpg").is_file(), "cells": cells(c),
+                "figures": [round(rect["end_s"] - rect["start_s"], 2) if "end_s" in rect else "",
+                            _fig(st.get("filter"), "kept_s"), _fig(st.get("filter"), "speed_mps"),
+                            _fig(st.get("odometry"), "length_m"), _fig(st.get("odometry"), "median_inliers", ""),
+                            _fig(st.get("shard"), "rows")],
+                "mix": ", ".join(f"{k} {n}" for k, n in mix.items())})
+    return _write(out / "index.html", _render(
+        "index.html", title="StereoUrban report", workspace=ws.root.name, hours_in=tot["hours_in"],
+        hours_kept=tot["hours_kept"], rows=tot["rows"], videos=len(rep["videos"]),
+        clips=sum(len(v["clips"]) for v in rep["videos"]),
+        stage_time=", ".join(f"{n} {tot['stage_seconds'].get(n, 0):.1f} s" for n in names),
+        statuses=("done", "filtered", "failed", "pending", "upstream"), scenarios=SCENARIOS, stage_names=names,
+        items=items, thumb_w=THUMB_W))
 
 
 def build_report(ws: Workspace, out: Path | None = None, progress: bool = False) -> dict[str, Any]:
@@ -337,8 +270,8 @@ def build_report(ws: Workspace, out: Path | None = None, progress: bool = False)
     state = read_json(state_path) if state_path.is_file() else {}
     new_state: dict[str, str] = {}
     built = skipped = 0
-    _write(out / "assets" / "style.css", CSS)
-    _write(out / "assets" / "report.js", JS)
+    _write(out / "assets" / "style.css", (TEMPLATES / "style.css").read_text())
+    _write(out / "assets" / "report.js", (TEMPLATES / "report.js").read_text())
     clips = [c for v in rep["videos"] for c in v["clips"]]
     for c in tqdm(clips, desc="report", unit="clip", disable=not progress):
         key = _clip_inputs(ws, c)

@@ -118,3 +118,15 @@ def test_the_site_in_headless_chromium(site):
         page.screenshot(path=str(ARTIFACTS / "report-shards.png"), full_page=True)
         browser.close()
     assert not errors, errors
+
+
+def test_the_pages_escape_what_they_show():
+    """A reason, a figure or a file name from a stranger's video is text, never markup."""
+    from stereourban.report import _render
+
+    evil = "<script>alert(1)</script>"
+    page = _render("clip.html", 2, title=evil, clip_id=evil, stages=[("probe", {"status": "failed", "reason": evil})],
+                   rotation=evil, dy_p90=evil, rig={"status": evil, "why": evil, "yaw_deg": evil, "yaw_sigma_deg": 1,
+                                                      "scale_sigma_pct": 1}, overlay=None, pictures=[], preview=None,
+                   files=[("a'b.json", evil)])
+    assert "<script>" not in page and page.count("&lt;script&gt;") >= 6 and "a&#39;b.json" in page
