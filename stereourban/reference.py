@@ -9,6 +9,7 @@ lines right above it), so the declaration stays the one place that says it; a te
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 import io
 import tokenize
@@ -16,6 +17,7 @@ import typing
 from typing import Any
 
 
+@functools.cache  # one tokenizing of a class for all its fields
 def _comments(cls: type) -> dict[str, str]:
     """{field name: its comment} of one dataclass's own body (none for a class made in code)."""
     try:

@@ -80,7 +80,7 @@ def verify_source(task: Task, ctx: StageContext) -> Outcome:
     media = ws.media_path(task.video_id)
     want_fp = json.loads(want.get("fingerprints_json") or "{}")
     if want_fp and not differ:
-        got_fp = source_fingerprints(media, float(rp.get("duration_s") or want["duration_s"]), len(want_fp))
+        got_fp = source_fingerprints(media, float(want["duration_s"]), len(want_fp))  # the times export used
         far = {t: hamming(got_fp[t], h) if t in got_fp else 64 for t, h in want_fp.items()}
         far = {t: d for t, d in far.items() if d > MAX_HAMMING}
         if far:
@@ -252,8 +252,9 @@ def rehydrate(release_dir: str | Path, workspace: str | Path, jobs: int | None =
               executor: str | None = None, echo=print) -> dict[str, Any]:
     """Rebuild ``workspace`` from the release in ``release_dir``; returns (and writes to
     ``W/rehydrate.json``) the per-video report. ``jobs``: the release's config's ``executor.jobs``
-    unless given; ``executor``: local unless given (the release may come from a Ray cluster). Raises ReleaseError for a damaged or hostile
-    release (nothing written), WorkspaceBusy when another process holds the workspace."""
+    unless given; ``executor``: local unless given (the release may come from a Ray cluster).
+    Raises ReleaseError for a damaged or hostile release (nothing written), WorkspaceBusy when
+    another process holds the workspace."""
     rel = load_release(release_dir)
     check_names(rel)
     ws = Workspace(workspace)
@@ -261,7 +262,8 @@ def rehydrate(release_dir: str | Path, workspace: str | Path, jobs: int | None =
         return _rehydrate(rel, ws, release_dir, jobs, progress, executor, echo)
 
 
-def _rehydrate(rel, ws: Workspace, release_dir, jobs: int, progress: bool, executor: str, echo) -> dict[str, Any]:
+def _rehydrate(rel, ws: Workspace, release_dir, jobs: int | None, progress: bool, executor: str | None,
+               echo) -> dict[str, Any]:
     from .pipeline import dump_config, load_config
 
     ws.clean_temporaries()

@@ -159,7 +159,7 @@ class WorkspaceBusy(RuntimeError):
     """Another process holds the workspace; the message names it."""
 
 
-_HELD: dict[str, list] = {}  # workspace root -> [fd, depth]: the lock is re-entrant within a process
+_HELD: set[str] = set()  # workspace roots this process holds: the lock is re-entrant within a process
 
 
 class Workspace:
@@ -178,12 +178,8 @@ class Workspace:
     def lock(self, command: str = "") -> Iterator[None]:
         """Hold the workspace for this process; WorkspaceBusy at once if another process holds it."""
         key = str(self.root)
-        if key in _HELD:
-            _HELD[key][1] += 1
-            try:
-                yield
-            finally:
-                _HELD[key][1] -= 1
+        if key in _HELD:  # held by an outer call of this process: it releases the lock
+            yield
             return
         fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
@@ -202,11 +198,11 @@ class Workspace:
                 "command": command or " ".join(sys.argv[:3])}
         os.ftruncate(fd, 0)
         os.pwrite(fd, json.dumps(info).encode(), 0)
-        _HELD[key] = [fd, 1]
+        _HELD.add(key)
         try:
             yield
         finally:
-            del _HELD[key]
+            _HELD.discard(key)
             os.ftruncate(fd, 0)
             fcntl.flock(fd, fcntl.LOCK_UN)
             os.close(fd)

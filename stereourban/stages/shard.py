@@ -19,7 +19,6 @@ import hashlib
 import json
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import pyarrow.parquet as pq
 
@@ -95,10 +94,10 @@ def run(task: Task, ctx: StageContext) -> Outcome:
     except RowsError as e:
         raise ItemFailed(str(e)) from None
     relabelled = None
-    released = Path(task.args.get("released_rows") or "")
-    if task.args.get("released_rows"):  # rehydrate: the labels are the release's, byte for byte
+    released = task.args.get("released_rows")
+    if released:  # rehydrate: the labels are the release's, byte for byte
         try:
-            relabelled = apply_labels(rows, pq.read_table(released).to_pylist(), str(released))
+            relabelled = apply_labels(rows, pq.read_table(released).to_pylist(), released)
         except ReleaseError as e:
             raise ItemFailed(str(e)) from None
     seconds = time.perf_counter() - t0

@@ -31,7 +31,6 @@ CONTAINERS = {b"moov", b"trak", b"mdia", b"minf", b"stbl", b"sv3d", b"proj", b"e
 VISUAL_ENTRIES = {b"avc1", b"avc3", b"hvc1", b"hev1", b"vp09", b"av01", b"mp4v"}
 STEREO_MODES = stereo_modes.ST3D  # st3d byte -> layout
 V1_UUID = bytes.fromhex("ffcc8263f8554a938814587a02521fdd")
-V1_STEREO = {"mono": "mono", "left-right": "sbs", "top-bottom": "tb"}
 MAX_XML = 64 << 10  # a V1 document is a few hundred bytes
 
 
@@ -193,7 +192,7 @@ def parse_v1_xml(xml: bytes) -> dict:
     tags = {el.tag.rsplit("}", 1)[-1]: (el.text or "").strip() for el in root.iter()}
     out: dict = {"spherical": tags.get("Spherical", "").lower() == "true"}
     if "StereoMode" in tags:
-        out["stereo"] = V1_STEREO.get(tags["StereoMode"].lower(), f"unknown({tags['StereoMode']})")
+        out["stereo"] = stereo_modes.V1.get(tags["StereoMode"].lower(), f"unknown({tags['StereoMode']})")
     proj = tags.get("ProjectionType", "equirectangular").lower()
     out["projection"] = "equirect" if proj == "equirectangular" else f"unknown(V1 {proj})"
     if not out["spherical"]:

@@ -21,3 +21,4 @@ MATROSKA = {v[1]: k for k, v in TABLE.items() if v[1] is not None}  # StereoMode
 AVSTEREO3D = {v[2]: k for k, v in TABLE.items() if v[2] is not None}  # AVStereo3DType -> layout
 ST3D_CODE = {k: v for v, k in ST3D.items()}  # layout -> st3d byte
 MATROSKA_CODE = {k: v for v, k in MATROSKA.items()}  # layout -> StereoMode
+V1 = {"mono": "mono", "left-right": "sbs", "top-bottom": "tb"}  # Spherical Video V1's StereoMode words
