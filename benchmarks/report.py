@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 from stereourban.ledger import Ledger
-from stereourban.report import build_report
+from stereourban.report.site import build_report
 from stereourban.workspace import Workspace
 
 

@@ -11,8 +11,8 @@ from pathlib import Path
 
 
 def _run(ws_src: Path, manifest: Path, executor: str, jobs: int) -> float:
-    from stereourban.pipeline import GRAPH, load_config
-    from stereourban.executor import StageContext, run_stage
+    from stereourban.runner.pipeline import GRAPH, load_config
+    from stereourban.runner.executor import StageContext, run_stage
     from stereourban.manifest import load_manifest
     from stereourban.stages import odometry, shard
     from stereourban.workspace import Workspace

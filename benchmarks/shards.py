@@ -12,7 +12,7 @@ from pathlib import Path
 
 def bench_write(ws_root: Path = Path("data/sample")) -> dict:
     from stereourban.clips import RectifiedClip
-    from stereourban.pipeline import load_config
+    from stereourban.runner.pipeline import load_config
     from stereourban.dataset.shards import write_part
     from stereourban.geometry.poses import read_tum
     from stereourban.dataset.rows import Timer, build_rows

@@ -2,7 +2,7 @@
 
 This module is the machinery only. Each concern declares its own settings dataclass next to
 the code that uses it (``RectifyConfig`` in ``stages/rectify.py``, ``VOSettings`` in
-``odometry/stereo_vo.py``, ...); ``pipeline.py`` nests them into the pipeline config, one table
+``odometry/stereo_vo.py``, ...); ``runner/pipeline.py`` nests them into the pipeline config, one table
 per stage. Every key is checked when a file is loaded: an unknown key, a wrong type, a value
 outside its declared choices or range is an error naming the file and the key.
 

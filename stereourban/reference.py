@@ -114,7 +114,7 @@ def _table(cls: type, prefix: str, rows: list[list[str]], nested: list[tuple[str
 
 def config_reference() -> str:
     """Markdown: one table per config table of the pipeline, every key with its default, bounds and meaning."""
-    from .pipeline import PipelineConfig
+    from .runner.pipeline import PipelineConfig
 
     out = ["# Configuration reference", "",
            "Generated from the settings declarations (`stereourban/reference.py`); every key of a pipeline",

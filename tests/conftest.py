@@ -70,10 +70,10 @@ def built(tmp_path_factory, render):
     import shutil
 
     from httpserver import MediaServer
-    from stereourban.executor import run_stage
+    from stereourban.runner.executor import run_stage
     from stereourban.export.annotations import export_annotations
     from stereourban.manifest import Source
-    from stereourban.pipeline import dump_config
+    from stereourban.runner.pipeline import dump_config
     from stereourban.stages import shard
     from test_odometry import pipeline
     from test_shard import shard_ctx

@@ -86,7 +86,9 @@ def corpus_shards(root: Path, videos: int = 8, seconds: float = 30.0, val: int =
     from stereourban.synth.render import Renderer
     from stereourban.synth.video import make_scene, render_poses, trajectory
 
-    cc = CorpusConfig(videos=videos, val_videos=val, test_videos=test, seconds=seconds, fps=2.0, seed=seed)
+    names = CorpusConfig(videos=videos).names()
+    cc = CorpusConfig(videos=videos, seconds=seconds, fps=2.0, seed=seed).with_split(
+        names[videos - test - val:videos - test], names[videos - test:])
     cam = Pinhole.from_hfov(W_IMG, H_IMG, 90.0)
     ray_z = cam.rays()[..., 2]  # range along a ray -> depth along the optical axis
     rule, parts = ArrivalRule(), []

@@ -13,9 +13,9 @@ import pytest
 import stagekit
 from stereourban.config import ConfigError
 from stereourban.dataset import schema
-from stereourban.executor import StageContext, run_stage
+from stereourban.runner.executor import StageContext, run_stage
 from stereourban.manifest import Source
-from stereourban.pipeline import GRAPH, PipelineConfig, load_config
+from stereourban.runner.pipeline import GRAPH, PipelineConfig, load_config
 from stereourban.stages.base import Outcome, Stage
 from stereourban.stages.graph import Graph
 from stereourban.workspace import Workspace

@@ -127,7 +127,8 @@ def test_every_command_speaks_one_vocabulary(tmp_path):
     assert res.exit_code == 2 and "is not a workspace (no ledger.sqlite)" in res.output
     assert not (tmp_path / "report").exists()
     res = runner.invoke(app, ["corpus", "--videos", "10", "--out", str(tmp_path / "c")])
-    assert res.exit_code == 2 and "--videos 10 makes corpus-004, corpus-005 the val split, but " in res.output
+    assert res.exit_code == 2 and ("pipelines/corpus.toml: [shard] val_videos names corpus-012, corpus-013, which a "
+                                   "corpus of 10 walks (corpus-000 to corpus-009) does not have") in res.output
 
 
 def test_synth_command_renders_with_ground_truth(tmp_path):

@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from stereourban.pipeline import ConfigError, PipelineConfig, dump_config, load_config
+from stereourban.runner.pipeline import ConfigError, PipelineConfig, dump_config, load_config
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -7,8 +7,8 @@ import shutil
 import pytest
 
 from httpserver import MediaServer
-from stereourban.pipeline import PipelineConfig
-from stereourban.executor import StageContext, run_stage
+from stereourban.runner.pipeline import PipelineConfig
+from stereourban.runner.executor import StageContext, run_stage
 from stereourban.ledger import Ledger
 from stereourban.manifest import Source
 from stereourban.stages import download

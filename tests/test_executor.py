@@ -4,8 +4,8 @@ import textwrap
 import time
 
 import stagekit
-from stereourban.pipeline import PipelineConfig
-from stereourban.executor import StageContext, run_stage
+from stereourban.runner.pipeline import PipelineConfig
+from stereourban.runner.executor import StageContext, run_stage
 from stereourban.ledger import Ledger
 from stereourban.manifest import Source
 from stereourban.workspace import TMP_PREFIX, Workspace, atomic_path
@@ -72,8 +72,8 @@ def test_kill_9_mid_write_leaves_no_output_and_rerun_completes(tmp_path):
     code = textwrap.dedent(f"""
         import sys; sys.path.insert(0, {str(stagekit.__file__.rsplit('/', 1)[0])!r})
         import stagekit
-        from stereourban.pipeline import PipelineConfig
-        from stereourban.executor import StageContext, run_stage
+        from stereourban.runner.pipeline import PipelineConfig
+        from stereourban.runner.executor import StageContext, run_stage
         from stereourban.manifest import Source
         from stereourban.workspace import Workspace
         cfg = PipelineConfig(); cfg.executor.progress = False
@@ -111,7 +111,7 @@ def test_atomic_path_removes_temporary_on_error(tmp_path):
 
 
 def test_redoing_an_item_invalidates_its_later_stages(tmp_path):
-    from stereourban.pipeline import GRAPH
+    from stereourban.runner.pipeline import GRAPH
     from stereourban.stages import download
 
     c = ctx(tmp_path)

@@ -8,9 +8,9 @@ import sys
 import numpy as np
 import pytest
 
-from stereourban.pipeline import PipelineConfig
+from stereourban.runner.pipeline import PipelineConfig
 from stereourban.stages.rectify import RectifyConfig
-from stereourban.executor import StageContext, run_stage
+from stereourban.runner.executor import StageContext, run_stage
 from stereourban.filters import motion
 from stereourban.filters.calibrate import calibrate
 from stereourban.filters.qwen2vl import Qwen2VLScorer, ScorerUnavailable, check_available

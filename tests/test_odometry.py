@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from stereourban.clips import RectifiedClip
-from stereourban.pipeline import PipelineConfig
+from stereourban.runner.pipeline import PipelineConfig
 from stereourban.stages.rectify import RectifyConfig
-from stereourban.executor import StageContext, run_stage
+from stereourban.runner.executor import StageContext, run_stage
 from stereourban.ledger import Ledger
 from stereourban.manifest import Source
 from stereourban.odometry.evaluate import evaluate_tum
@@ -395,8 +395,8 @@ def test_each_clip_says_how_sure_its_scale_is(walk):
     contract's fields, the same figures in the ledger and in inspect --json."""
     import json
 
-    from stereourban.inspect import workspace_report
-    from stereourban.pipeline import GRAPH
+    from stereourban.report.inspect import workspace_report
+    from stereourban.runner.pipeline import GRAPH
 
     _, ctx, led = walk
     rig = json.loads(ctx.workspace.rig_path("walk-c000").read_text())

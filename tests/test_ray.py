@@ -16,8 +16,8 @@ import pytest
 ray = pytest.importorskip("ray")
 
 import stagekit  # noqa: E402
-from stereourban.pipeline import PipelineConfig  # noqa: E402
-from stereourban.executor import StageContext, run_stage  # noqa: E402
+from stereourban.runner.pipeline import PipelineConfig  # noqa: E402
+from stereourban.runner.executor import StageContext, run_stage  # noqa: E402
 from stereourban.ledger import Ledger  # noqa: E402
 from stereourban.manifest import Source  # noqa: E402
 from stereourban.stages import download, filter as filter_stage, odometry, probe, rectify, shard  # noqa: E402
@@ -135,7 +135,7 @@ def test_the_default_install_runs_without_ray(tmp_path):
             "from typer.testing import CliRunner\n"
             "r = CliRunner().invoke(app, ['run', '--help'])\n"
             "assert r.exit_code == 0 and '--executor' in r.output, r.output\n"
-            "import stereourban.stages, stereourban.executor\n")
+            "import stereourban.stages, stereourban.runner.executor\n")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).returncode == 0
 
 

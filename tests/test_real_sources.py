@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from stereourban.clips import RectifiedClip
-from stereourban.executor import StageContext, run_stage
+from stereourban.runner.executor import StageContext, run_stage
 from stereourban.ledger import Ledger
 from stereourban.manifest import Source
 from stereourban.odometry.evaluate import evaluate_tum
-from stereourban.pipeline import GRAPH, PipelineConfig
+from stereourban.runner.pipeline import GRAPH, PipelineConfig
 from stereourban.stages.rectify import RectifyConfig, plan_clips, rectify_clip
 from stereourban.synth import webm as webmmux
 from stereourban.synth.encode import reencode

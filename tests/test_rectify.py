@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from stereourban.clips import RectifiedClip
-from stereourban.pipeline import PipelineConfig
+from stereourban.runner.pipeline import PipelineConfig
 from stereourban.stages.rectify import RectifyConfig
-from stereourban.executor import StageContext, run_stage
+from stereourban.runner.executor import StageContext, run_stage
 from stereourban.geometry.camera import Equirect, Pinhole
 from stereourban.geometry.poses import invert_pose, make_pose
 from stereourban.ledger import Ledger

@@ -24,8 +24,8 @@ from stereourban.export.camera_formats import ExportError
 from stereourban.export.lerobot import export_lerobot
 from stereourban.geometry.poses import read_tum_rows
 from stereourban.manifest import Source
-from stereourban.rehydrate import rehydrate
-from stereourban.release import LABEL_COLUMNS, ReleaseError
+from stereourban.export.rehydrate import rehydrate
+from stereourban.export.release import LABEL_COLUMNS, ReleaseError
 from stereourban.synth.encode import SourceWriter
 from stereourban.video import spherical
 from stereourban.workspace import Workspace, file_sha256
@@ -216,7 +216,7 @@ def test_a_black_span_and_blurred_frames_go_through_every_export_format(built, t
     import av
 
     from stereourban.clips import RectifiedClip
-    from stereourban.executor import run_stage
+    from stereourban.runner.executor import run_stage
     from stereourban.export.camera_formats import export
     from stereourban.stages import odometry, shard
     from stereourban.stages.base import StageContext

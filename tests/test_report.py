@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from stereourban.cli import app
-from stereourban.report import build_report
+from stereourban.report.site import build_report
 from stereourban.workspace import Workspace
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "build" / "test-artifacts"
@@ -53,7 +53,7 @@ def test_the_overlay_runs_at_the_clips_rate_and_its_depth_panel_spans_the_metric
     import numpy as np
 
     from stereourban.clips import RectifiedClip
-    from stereourban.report import DEPTH_RANGE_M, depth_colour
+    from stereourban.report.site import DEPTH_RANGE_M, depth_colour
 
     ws, out = site
     with av.open(str(out / "clips" / "walk-c000" / "overlay.mp4")) as c:
@@ -122,7 +122,7 @@ def test_the_site_in_headless_chromium(site):
 
 def test_the_pages_escape_what_they_show():
     """A reason, a figure or a file name from a stranger's video is text, never markup."""
-    from stereourban.report import _render
+    from stereourban.report.site import _render
 
     evil = "<script>alert(1)</script>"
     page = _render("clip.html", 2, title=evil, clip_id=evil, stages=[("probe", {"status": "failed", "reason": evil})],

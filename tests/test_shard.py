@@ -17,7 +17,7 @@ from stereourban.dataset.depth import decode_png_mm, disparity
 from stereourban.dataset.labels import Trajectory, to_ground
 from stereourban.dataset.loader import GroupedSampler, ShardDataset, collate
 from stereourban.dataset.people import HOGPeople, PeopleSettings, people_tags
-from stereourban.executor import StageContext, run_stage
+from stereourban.runner.executor import StageContext, run_stage
 from stereourban.geometry.camera import Pinhole
 from stereourban.geometry.poses import read_tum
 from stereourban.manifest import Source

@@ -223,13 +223,15 @@ def test_corpus_layouts_mirror_detour_and_pause_do_what_they_say():
     still = (t > 6.0) & (t < 9.0)
     steps = np.linalg.norm(np.diff(pleft[:, :2, 3], axis=0), axis=1) * base.fps
     assert steps[still[1:]].max() < 0.05 and steps[~still[1:]].mean() > 1.0
-    # the corpus: held-out walks are named in pipelines/corpus.toml, as its config says
-    import tomllib
+    # the corpus's split is the one its pipeline config names, which shard splits by
+    from stereourban.runner.pipeline import load_config
 
-    cc = CorpusConfig()
-    shard = tomllib.loads(open("pipelines/corpus.toml").read())["shard"]
-    assert shard["test_videos"] == [n for n in cc.names() if cc.split_of(n) == "test"]
-    assert shard["val_videos"] == [n for n in cc.names() if cc.split_of(n) == "val"]
+    sh = load_config("pipelines/corpus.toml").shard
+    cc = CorpusConfig().with_split(sh.val_videos, sh.test_videos)
+    assert [n for n in cc.names() if cc.split_of(n) == "test"] == sh.test_videos == [f"corpus-{i:03d}" for i in range(14, 18)]
+    assert cc.split_of("corpus-012") == "val" and cc.split_of("corpus-000") == "train"
+    with pytest.raises(ValueError, match="in both val_videos and test_videos"):
+        cc.with_split(["corpus-001"], ["corpus-001"])
     kinds = [(c.turn_deg, c.mirror, bool(c.detours), bool(c.pauses), c.preset) for c, _ in corpus_configs(cc).values()]
     assert {k[0] for k in kinds} == {0.0, 90.0} and {k[1] for k in kinds} == {False, True}
     assert any(k[2] for k in kinds) and any(k[3] for k in kinds) and {k[4] for k in kinds} == {"walk", "crowd"}

@@ -88,7 +88,7 @@ def rehydrate_cmd(annotations: Path = typer.Option(..., "--annotations", help="A
                   as_json: bool = typer.Option(False, "--json", help="Print the per-video report as JSON.")) -> None:
     """Rebuild a workspace from an annotations release: download each source again, check it is the
     released video, rebuild clips, pairs and shards with the released calibration, poses and labels."""
-    from ..rehydrate import ReleaseError, rehydrate
+    from ..export.rehydrate import ReleaseError, rehydrate
 
     try:
         if executor is not None:
@@ -116,7 +116,7 @@ def report_cmd(workspace: Path = WorkspaceOpt,
                out: Optional[Path] = typer.Option(None, "--out", help="Folder of the site (default W/report)"),
                quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar.")) -> None:
     """A static HTML report of the workspace: every video and clip, its decisions, overlay videos and plots."""
-    from ..report import build_report
+    from ..report.site import build_report
 
     _require_workspace(workspace)
     rep = build_report(Workspace(workspace), out, progress=not quiet)
@@ -154,8 +154,8 @@ def inspect_cmd(workspace: Optional[Path] = typer.Option(None, "--workspace", "-
         return
     if workspace is None:
         fail("give --workspace W (or --shards DIR)")
-    from ..inspect import print_report, workspace_report
-    from ..pipeline import GRAPH
+    from ..report.inspect import print_report, workspace_report
+    from ..runner.pipeline import GRAPH
 
     _require_workspace(workspace)
     report = workspace_report(Workspace(workspace), GRAPH.stages)

@@ -101,29 +101,26 @@ def corpus_cmd(out: Path = typer.Option(Path("data/corpus-source"), help="Folder
                manifest: Path = typer.Option(Path("manifests/corpus.csv"), help="Manifest to write"),
                config: Path = typer.Option(Path("pipelines/corpus.toml"), "--config", "-c",
                                            help="The corpus's pipeline config: its [shard] val_videos and "
-                                           "test_videos must be this corpus's split"),
-               videos: int = typer.Option(18, "--videos", help="Walks (the last 4 are the test split, the 2 before "
-                                          "them val)"),
+                                           "test_videos are the corpus's split"),
+               videos: int = typer.Option(18, "--videos", help="Walks (the config names which are val and test)"),
                seconds: float = typer.Option(50.0, "--seconds"), fps: float = typer.Option(10.0, "--fps"),
                eye_size: int = typer.Option(480, "--eye-size", "--eye", help="Square eye size, px"),
                seed: int = typer.Option(0, "--seed"),
                jobs: int = typer.Option(2, "--jobs", "-j"), quiet: bool = QuietOpt) -> None:
     """Render the synthetic training corpus once (cached) and write its manifest."""
+    from ..runner.pipeline import load_config
     from ..synth.corpus import CorpusConfig, build_corpus
 
-    cc = CorpusConfig(videos=videos, seconds=seconds, fps=fps, eye=eye_size, seed=seed)
-    if config.is_file():
-        from ..pipeline import load_config
-
-        try:
-            sh = load_config(config).shard
-        except ConfigError as e:
-            fail(str(e))
-        for split, named in (("val", sh.val_videos), ("test", sh.test_videos)):
-            ours = [n for n in cc.names() if cc.split_of(n) == split]
-            if sorted(named) != ours:
-                fail(f"--videos {videos} makes {', '.join(ours) or 'no video'} the {split} split, but {config} "
-                     f"names {', '.join(named) or 'none'} ([shard] {split}_videos): change one so they agree")
+    if not config.is_file():
+        fail(f"{config}: no such pipeline config (the corpus's split is its [shard] val_videos and test_videos)")
+    try:
+        sh = load_config(config).shard
+        cc = CorpusConfig(videos=videos, seconds=seconds, fps=fps, eye=eye_size, seed=seed).with_split(
+            sh.val_videos, sh.test_videos)
+    except ConfigError as e:
+        fail(str(e))
+    except ValueError as e:
+        fail(f"{config}: {e}: change --videos or the config so they agree")
     sources = build_corpus(out, manifest, cc, jobs=jobs, progress=not quiet)
     typer.echo(f"{len(sources)} corpus walks in {out}; manifest {manifest}")
 

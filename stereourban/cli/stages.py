@@ -22,7 +22,7 @@ def _prepare(manifest: Optional[Path], workspace: Path, config: Optional[Path], 
              stages: list, options: dict, address: Optional[str] = None, held: Optional[contextlib.ExitStack] = None,
              command: str = "") -> tuple[list[Source], Workspace, object]:
     """Validate everything (config, manifest, each stage's setup: models present) before writing anything."""
-    from ..pipeline import dump_config, load_config
+    from ..runner.pipeline import dump_config, load_config
 
     try:
         cfg = load_config(config)
@@ -32,7 +32,7 @@ def _prepare(manifest: Optional[Path], workspace: Path, config: Optional[Path], 
             cfg.executor.ray.address = address
         check_executor(cfg.executor.kind, "executor")
         if cfg.executor.kind == "ray":
-            from ..ray_executor import ray_module
+            from ..runner.ray_executor import ray_module
 
             ray_module()
         if manifest is None:
@@ -70,8 +70,8 @@ def _run_stages(names: list[str], manifest: Optional[Path], workspace: Path, con
 
 
 def _stages_held(names, manifest, workspace, config, jobs, force, executor, quiet, address, options, held) -> None:
-    from ..executor import run_stage
-    from ..pipeline import GRAPH
+    from ..runner.executor import run_stage
+    from ..runner.pipeline import GRAPH
     from ..stages.base import StageContext
 
     stages = [GRAPH.get(n) for n in names]
@@ -133,7 +133,7 @@ def _stage_command(name: str, names: list[str], help_text: str, stages: list) ->
 
 
 def _register() -> None:
-    from ..pipeline import GRAPH
+    from ..runner.pipeline import GRAPH
 
     for stage in GRAPH.stages:  # the pipeline's order in --help
         _stage_command(stage.name, [stage.name], stage.help, [stage])

@@ -41,7 +41,7 @@ from ..dataset.schema import BY_NAME
 from ..dataset.shards import SPLITS, read_dataset, shard_files
 from ..geometry.poses import TUM_COLUMNS, read_tum_rows
 from ..ledger import DONE, Ledger
-from ..release import LABEL_COLUMNS, RELEASE, RELEASE_VERSION, TABLES, source_fingerprints
+from .release import LABEL_COLUMNS, RELEASE, RELEASE_VERSION, TABLES, source_fingerprints
 from ..workspace import Workspace, atomic_dir, file_sha256, read_json
 from .camera_formats import ExportError
 

@@ -16,8 +16,8 @@ def estimate_readout(frames: list, K: np.ndarray, baseline_m: float, settings: V
     smallest mean PnP reprojection error wins, refined by a parabola through its neighbours. A
     readout must beat the global shutter's error by ``min_gain`` (3 %) to count: a straight walk
     barely shows a rolling shutter (it is the turning that skews rows), and noise alone moves the
-    curve by 1-2 %. (On our renders: 26.8 ms for a 30 ms readout on a turn, a 15 % gain; 0 for a
-    global shutter.) Returns the estimate (ms), the gain and each candidate's error (px)."""
+    curve by 1-2 %. Returns the estimate (ms; 0 where no readout counts), the gain and each
+    candidate's error (px)."""
     from dataclasses import replace
 
     errors = []

@@ -127,8 +127,8 @@ class StereoVO:
         stereo pair triangulates exactly there, at most a few centimetres from the frame's (middle
         row's) camera. A keyframe's new points are moved to its pose by its motion at once (the
         backward difference, ``_place_new``), and again once the next frame gives that motion as a
-        central difference (``_step_twist``); with the first move alone the crowd walk's scale
-        error was 0.61 %, with the second too 0.34 % (the benchmark's view walks)."""
+        central difference (``_step_twist``). Returns (N, 3) points from left pixels ``uv`` and
+        their right matches ``uv_r`` (rectified: disparity along x only, > 0)."""
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
         z = fx * self.B / (uv[:, 0] - uv_r[:, 0])
         return np.stack([(uv[:, 0] - cx) * z / fx, (uv[:, 1] - cy) * z / fy, z], axis=1)

@@ -85,7 +85,7 @@ def predict_on_ray(ckpt: str | Path, shards: Path, split: str, device: str = "au
     """``predict`` on a pool of Ray actors (each loads the checkpoint once); same order and values."""
     from ray.util import ActorPool
 
-    from ..ray_executor import connect, ray_module
+    from ..runner.ray_executor import connect, ray_module
 
     ray = ray_module()
     connect(address)

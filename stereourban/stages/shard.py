@@ -34,7 +34,7 @@ from ..filters.decision import FilterDecision
 from ..geometry.poses import read_tum
 from ..ledger import DONE, Ledger
 from ..manifest import Source
-from ..release import ReleaseError, apply_labels
+from ..export.release import ReleaseError, apply_labels
 from .base import Filtered, ItemFailed, Outcome, Stage, StageContext, Task
 
 

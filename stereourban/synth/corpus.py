@@ -4,10 +4,11 @@ walks over varied streets, rendered small and run through the whole pipeline lik
 Each walk draws, from its own seed: the street's width, a right or a left turn into a side
 street or a walk straight over its crossing, where that comes, obstacles passed on the
 sidewalk (detours), a stop at the kerb (pauses), a quiet street or a crowd with near passers,
-the walker's speed and height. Videos are named ``corpus-NNN``; the last ``test_videos`` are held
-out for testing and the ``val_videos`` before them for validation (``pipelines/corpus.toml``
-names them in ``[shard]``), so no walk is in two splits. Rendered once: a video whose ground
-truth records the same config is not rendered again.
+the walker's speed and height. Videos are named ``corpus-NNN``. Which walks validate and which
+are held out for testing is said once, by the corpus's pipeline config (``pipelines/corpus.toml``,
+``[shard] val_videos`` and ``test_videos``, which the shard stage splits by); ``CorpusConfig``
+takes its split from there (``with_split``), so the rendered record and the shards cannot
+disagree. Rendered once: a video whose ground truth records the same config is not rendered again.
 """
 
 from __future__ import annotations
@@ -28,8 +29,8 @@ from .video import SynthConfig
 @dataclass
 class CorpusConfig:
     videos: int = 18
-    val_videos: int = 2  # the videos just before the test ones
-    test_videos: int = 4  # the last ones: held out
+    val: tuple[str, ...] = ()  # the validation walks: the pipeline config's [shard] val_videos
+    test: tuple[str, ...] = ()  # the held-out walks: its [shard] test_videos
     seconds: float = 50.0  # per walk: at 1 Hz a row needs 4 s of context and 11 s of future
     fps: float = 10.0  # the label rate is 1 Hz; VO tracks a walk at 10 fps (docs/policy.md, "Training corpus")
     eye: int = 480  # square eyes, px: at 384 the VO's scale error passed 1 % (docs/policy.md, "Training corpus")
@@ -39,10 +40,21 @@ class CorpusConfig:
         return [f"corpus-{i:03d}" for i in range(self.videos)]
 
     def split_of(self, name: str) -> str:
-        i = self.names().index(name)
-        if i >= self.videos - self.test_videos:
-            return "test"
-        return "val" if i >= self.videos - self.test_videos - self.val_videos else "train"
+        return "test" if name in self.test else "val" if name in self.val else "train"
+
+    def with_split(self, val_videos, test_videos) -> "CorpusConfig":
+        """This corpus split as a pipeline config's ``[shard]`` says. Raises ValueError where it
+        names a walk this corpus does not render, or one walk in both splits."""
+        names = set(self.names())
+        for split, named in (("val", val_videos), ("test", test_videos)):
+            missing = [n for n in named if n not in names]
+            if missing:
+                raise ValueError(f"[shard] {split}_videos names {', '.join(missing)}, which a corpus of "
+                                 f"{self.videos} walks (corpus-000 to corpus-{self.videos - 1:03d}) does not have")
+        both = sorted(set(val_videos) & set(test_videos))
+        if both:
+            raise ValueError(f"[shard] names {', '.join(both)} in both val_videos and test_videos")
+        return dataclasses.replace(self, val=tuple(val_videos), test=tuple(test_videos))
 
 
 def walk_config(cc: CorpusConfig, index: int) -> tuple[SynthConfig, str]:

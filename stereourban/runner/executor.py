@@ -17,10 +17,10 @@ from typing import Callable, Sequence
 
 from tqdm import tqdm
 
-from .ledger import DONE, FILTERED, FINAL, Ledger
-from .manifest import Source
-from .stages.base import ItemFailed, Result, Stage, StageContext, Task, died, execute
-from .workspace import atomic_write_text
+from ..ledger import DONE, FILTERED, FINAL, Ledger
+from ..manifest import Source
+from ..stages.base import ItemFailed, Result, Stage, StageContext, Task, died, execute
+from ..workspace import atomic_write_text
 
 Record = Callable[[Result], None]
 

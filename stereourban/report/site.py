@@ -17,7 +17,7 @@
 - ``shards.html``: the scenario mix, label distributions (step length, turn angle, arrival
   share), the splits and their videos.
 
-The pictures are ``report_figures.py``'s. Each page records a key of what it was built from
+The pictures are ``figures.py``'s. Each page records a key of what it was built from
 (``_state.json``: sizes and times of its input files, its ledger records); a page whose key is
 unchanged is not rebuilt, and no file is rewritten with the bytes it already has, so a second
 run without changes writes nothing.
@@ -34,11 +34,11 @@ from typing import Any
 
 import numpy as np
 
-from . import __version__
+from .. import __version__
 from .inspect import workspace_report
-from .report_figures import (DEPTH_RANGE_M, THUMB_W, depth_colour, filter_png, overlay_video, png,  # noqa: F401
+from .figures import (DEPTH_RANGE_M, THUMB_W, depth_colour, filter_png, overlay_video, png,  # noqa: F401
                              rectify_png, thumb, trajectory_png)
-from .workspace import Workspace, atomic_write_bytes, read_json
+from ..workspace import Workspace, atomic_write_bytes, read_json
 
 REPORT_VERSION = 2  # part of every page's key: a new layout rebuilds every page (2: Jinja2 templates)
 STATE = "_state.json"
@@ -71,7 +71,7 @@ def _key(*parts: Any) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
-TEMPLATES = Path(__file__).parent / "templates" / "report"
+TEMPLATES = Path(__file__).parent / "templates"
 
 
 def _render(template: str, depth: int = 0, **context: Any) -> str:
@@ -149,7 +149,7 @@ def _shards_page(ws: Workspace, out: Path) -> bool:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from .dataset.shards import SCENARIOS, SPLITS, read_dataset, shard_files
+    from ..dataset.shards import SCENARIOS, SPLITS, read_dataset, shard_files
 
     try:
         rec = read_dataset(ws.shards_dir())
@@ -212,7 +212,7 @@ def _fig(st: dict, key: str, default: Any = "") -> Any:
 
 
 def _index(ws: Workspace, rep: dict[str, Any], stages: list, out: Path) -> bool:
-    from .dataset.shards import SCENARIOS
+    from ..dataset.shards import SCENARIOS
 
     tot = _totals(ws, rep)
     names = [s.name for s in stages]
@@ -259,7 +259,7 @@ def build_report(ws: Workspace, out: Path | None = None, progress: bool = False)
     """Build (or bring up to date) the report of ``ws`` in ``out`` (default ``W/report``)."""
     from tqdm import tqdm
 
-    from .pipeline import GRAPH
+    from ..runner.pipeline import GRAPH
 
     t0 = time.perf_counter()
     out = Path(out) if out is not None else ws.root / "report"

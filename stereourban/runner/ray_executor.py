@@ -16,8 +16,8 @@ from __future__ import annotations
 import os
 from typing import Callable
 
-from .config import ConfigError
-from .stages.base import Result, Stage, StageContext, Task, died, execute
+from ..config import ConfigError
+from ..stages.base import Result, Stage, StageContext, Task, died, execute
 
 _ENV = {"TQDM_DISABLE": "1"}  # per-item bars of workers would interleave with the driver's
 

@@ -35,14 +35,14 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .executor import run_stage
-from .geometry.poses import TUM_COLUMNS, tum_text
-from .ledger import DONE, Ledger
-from .manifest import Source, write_manifest
+from ..runner.executor import run_stage
+from ..geometry.poses import TUM_COLUMNS, tum_text
+from ..ledger import DONE, Ledger
+from ..manifest import Source, write_manifest
 from .release import LABEL_COLUMNS, RELEASE, ReleaseError, check_names, hamming, load_release, source_fingerprints
-from .stages import download, probe, rectify, shard
-from .stages.base import ItemFailed, Outcome, Stage, StageContext, Task, source_args
-from .workspace import ClipFiles, Workspace, atomic_dir, atomic_write_json, atomic_write_text, file_sha256, read_json
+from ..stages import download, probe, rectify, shard
+from ..stages.base import ItemFailed, Outcome, Stage, StageContext, Task, source_args
+from ..workspace import ClipFiles, Workspace, atomic_dir, atomic_write_json, atomic_write_text, file_sha256, read_json
 
 ORDER = ("download", "probe", "verify", "rectify", "filter", "odometry", "shard")
 MAX_HAMMING = 10  # of a frame fingerprint's 64 bits: re-encodes stay within ~4, other pictures ~32
@@ -264,7 +264,7 @@ def rehydrate(release_dir: str | Path, workspace: str | Path, jobs: int | None =
 
 def _rehydrate(rel, ws: Workspace, release_dir, jobs: int | None, progress: bool, executor: str | None,
                echo) -> dict[str, Any]:
-    from .pipeline import dump_config, load_config
+    from ..runner.pipeline import dump_config, load_config
 
     ws.clean_temporaries()
     if rel.config_text:

@@ -11,10 +11,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from . import config
-from .config import ConfigError, dump_config
-from .stages import download, filter, odometry, probe, rectify, shard
-from .stages.graph import Graph
+from .. import config
+from ..config import ConfigError, dump_config
+from ..stages import download, filter, odometry, probe, rectify, shard
+from ..stages.graph import Graph
 
 GRAPH = Graph([
     download.STAGE,  # manifest rows -> videos/<video_id>/source.media

@@ -10,9 +10,9 @@ import json
 
 from typing import Any
 
-from .ledger import FAILED, FILTERED, PENDING, Ledger
-from .manifest import ManifestError, load_manifest
-from .workspace import Workspace
+from ..ledger import FAILED, FILTERED, PENDING, Ledger
+from ..manifest import ManifestError, load_manifest
+from ..workspace import Workspace
 
 UPSTREAM = "upstream"  # an earlier stage filtered or failed the item: it will not run
 

@@ -1,4 +1,4 @@
-"""The report's pictures (``report.py`` builds the pages around them): the overlay video (the
+"""The report's pictures (``site.py`` builds the pages around them): the overlay video (the
 clip at its own rate with the nearest row's labels and depth on a fixed metric scale), the
 top-down trajectory, the filter's timeline, the rectification check and the thumbnail."""
 
@@ -10,9 +10,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .dataset.depth import decode_png_mm
-from .dataset.report import draw_row
-from .workspace import Workspace
+from ..dataset.depth import decode_png_mm
+from ..dataset.report import draw_row
+from ..workspace import Workspace
 
 THUMB_W = 160
 
@@ -73,8 +73,8 @@ def overlay_video(rows: list[dict[str, Any]], clip_dir: Path, path: Path) -> tup
     """The clip at its own (odometry) rate, each frame with the labels of the nearest row, as a
     browser-playable H.264 MP4 (yuv420p, faststart); returns its duration in s. Without the
     rectified clip: the rows' own views at the label rate."""
-    from .clips import RectifiedClip
-    from .video.io import H264Writer
+    from ..clips import RectifiedClip
+    from ..video.io import H264Writer
 
     clip = RectifiedClip(clip_dir)
     times = np.array([r["timestamp_s"] for r in rows])
@@ -110,7 +110,7 @@ def trajectory_png(ws: Workspace, clip_id: str, figures: dict[str, Any]) -> byte
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .geometry.poses import read_tum
+    from ..geometry.poses import read_tum
 
     tums = ws.trajectories(clip_id)
     if not tums:
@@ -187,8 +187,8 @@ def rectify_png(clip_dir: Path, calib: dict[str, Any]) -> bytes | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .clips import RectifiedClip
-    from .geometry.rectify import vertical_residual
+    from ..clips import RectifiedClip
+    from ..geometry.rectify import vertical_residual
 
     clip = RectifiedClip(clip_dir)
     if not clip.exists():
@@ -217,7 +217,7 @@ def rectify_png(clip_dir: Path, calib: dict[str, Any]) -> bytes | None:
 
 
 def thumb(rows: list[dict[str, Any]], clip_dir: Path) -> bytes | None:
-    from .clips import RectifiedClip
+    from ..clips import RectifiedClip
 
     img = None
     if rows:

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from .dataset.schema import COLUMNS
-from .workspace import file_sha256
+from ..dataset.schema import COLUMNS
+from ..workspace import file_sha256
 
 RELEASE_VERSION = 1
 RELEASE = "release.json"
@@ -116,7 +116,7 @@ CLIP_FILE_RE = r"{clip}(\.[0-9]{{1,4}})?\.tum"
 def check_names(rel: "Release") -> None:
     """Every id and file name the release would make rehydrate write, checked against the
     manifest's rules before anything is written; ReleaseError listing each problem."""
-    from .manifest import VIDEO_ID_RE
+    from ..manifest import VIDEO_ID_RE
 
     problems: list[str] = []
     videos = set()
@@ -175,7 +175,7 @@ def source_fingerprints(media: Path, duration_s: float, count: int = 3) -> dict[
     import av
     import cv2
 
-    from .video.probe import decode_at
+    from ..video.probe import decode_at
 
     out = {}
     with av.open(str(media)) as c:

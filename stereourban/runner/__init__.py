@@ -1,0 +1,2 @@
+"""Running the stages: the declared graph and its config (pipeline.py), the runners (executor.py,
+ray_executor.py)."""
