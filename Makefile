@@ -22,9 +22,10 @@ $(STAMP): pyproject.toml requirements.lock
 
 install: $(STAMP)
 
-# the tests also cover the Ray executor: the optional extra, on top of the default install
+# the tests also cover the Ray executor and `stereourban view` (Rerun): the optional extras, on top
+# of the default install
 $(RAY_STAMP): $(STAMP)
-	$(BIN)/python -m pip install -q -c requirements.lock -e '.[dev,bench,ray]'
+	$(BIN)/python -m pip install -q -c requirements.lock -e '.[dev,bench,ray,view]'
 	touch $(RAY_STAMP)
 
 # The embedded sample: synthetic VR180 clips with ground truth, rendered once (cached).

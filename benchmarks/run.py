@@ -31,6 +31,8 @@ alternatives and the decode floor in the same run, as JSON (benchmarks/report.js
   local executor and on a local Ray (speed-ups).
 - synth: render time per stereo frame and a 10 s / 30 fps clip's wall time.
 - decode/probe: the sample's decode rate and probe's cost relative to it.
+- report: the HTML report's cost against the run's stage time, and each clip's Rerun recording
+  (`stereourban view`) against that clip's pipeline time (run `make stages` first).
 - nuisances: the VO's ATE, scale error and speed on three walks rendered clean and with a
   rolling shutter, motion blur, exposure / white-balance steps, a streaming re-encode and all
   of them, the rolling-shutter model off and on (renders made once into data/bench/nuisance).
@@ -241,6 +243,9 @@ def main() -> None:
         r = report["report"]
         say(f"report: {r['report_s']} s for {r['clips']} clips = {100 * r['share_of_stage_time']:.1f} % of the run's "
             f"stage time ({r['stage_wall_s']} s); a re-run {r['rerun_s']} s, {r['rerun_built']} pages rebuilt")
+        for v in r.get("view", []):
+            say(f"view {v['clip']} ({v['clip_s']} s, {v['frames']} frames, {v['rows']} rows): {v['view_s']} s = "
+                f"{100 * v['share']:.1f} % of its {v['pipeline_s']} s of pipeline time, {v['mb']} MB")
     for e in report.get("rectify_per_eye", []) + report.get("rectify_per_eye_yuv420p", []):
         say(f"rectify {e['eye']} -> {e['view']}: ours {e['ours_ms']} ms/eye, v360 {e['v360_ms']} ms "
               f"({e['speedup_vs_v360']}x), py360convert {e['py360convert_ms']} ms ({e['speedup_vs_py360convert']}x)")

@@ -3,6 +3,7 @@ the LeRobot export read by lerobot itself, the shard folder read by Hugging Face
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import shutil
@@ -22,7 +23,7 @@ from stereourban.cli import app
 from stereourban.export.annotations import export_annotations
 from stereourban.export.camera_formats import ExportError
 from stereourban.export.lerobot import export_lerobot
-from stereourban.geometry.poses import read_tum_rows
+from stereourban.geometry.poses import read_tum, read_tum_rows
 from stereourban.manifest import Source
 from stereourban.export.rehydrate import rehydrate
 from stereourban.export.release import LABEL_COLUMNS, ReleaseError
@@ -251,6 +252,20 @@ def test_a_black_span_and_blurred_frames_go_through_every_export_format(built, t
     assert export_lerobot(ws, tmp_path / "lerobot")["total_episodes"] >= 2
     for fmt in ("kitti", "opencv", "ros"):
         assert export(ws, fmt, tmp_path / fmt), fmt
+    # and into its Rerun recording: the stop at the black span with its reason, the frames no kept
+    # segment placed among the unposed ones, every frame once
+    from stereourban.report.view import read_recording, telemetry_off, write_recording
+
+    telemetry_off()
+    counts = write_recording(ws, "walk-c000")
+    rec = read_recording(counts["path"])
+    quality = list(csv.DictReader((ws.odometry_dir() / "walk-c000.quality.csv").open()))
+    posed = sum(len(read_tum(p)[0]) for p in ws.trajectories("walk-c000"))
+    assert counts["frames"] == len(quality) and counts["posed"] == posed
+    assert counts["frames"] - posed == len(rec["/unposed/left"]["EncodedImage:blob"]) >= 5  # the black span at least
+    stops = [lab for (lab,) in rec["/world/segment-1/stops"]["Points3D:labels"]]
+    assert any(s.startswith("black frame at") for s in stops), stops
+    assert any(t.startswith("2.00 s: blurred") for (t,) in rec["/events"]["TextLog:text"])
 
 
 def test_exports_of_a_workspace_without_shards_say_what_to_run(tmp_path):

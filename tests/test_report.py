@@ -128,5 +128,5 @@ def test_the_pages_escape_what_they_show():
     page = _render("clip.html", 2, title=evil, clip_id=evil, stages=[("probe", {"status": "failed", "reason": evil})],
                    rotation=evil, dy_p90=evil, rig={"status": evil, "why": evil, "yaw_deg": evil, "yaw_sigma_deg": 1,
                                                       "scale_sigma_pct": 1}, overlay=None, pictures=[], preview=None,
-                   files=[("a'b.json", evil)])
-    assert "<script>" not in page and page.count("&lt;script&gt;") >= 6 and "a&#39;b.json" in page
+                   recording={"href": None, "path": evil, "command": evil}, files=[("a'b.json", evil)])
+    assert "<script>" not in page and page.count("&lt;script&gt;") >= 8 and "a&#39;b.json" in page

@@ -1,5 +1,5 @@
-"""What a workspace holds and where it goes: ``inspect``, ``report``, ``export``, ``rehydrate``,
-``evaluate-odometry``."""
+"""What a workspace holds and where it goes: ``inspect``, ``report``, ``view``, ``export``,
+``rehydrate``, ``evaluate-odometry``."""
 
 from __future__ import annotations
 
@@ -122,6 +122,39 @@ def report_cmd(workspace: Path = WorkspaceOpt,
     rep = build_report(Workspace(workspace), out, progress=not quiet)
     typer.echo(f"report: {rep['clips_built']} clip page(s) built, {rep['clips_skipped']} up to date, "
                f"{rep['seconds']:.1f} s: {Path(rep['out']) / 'index.html'}")
+
+
+@app.command("view")
+def view_cmd(workspace: Path = WorkspaceOpt,
+             clip: Optional[str] = typer.Option(None, "--clip", help="The clip to record (a clip id of the workspace)"),
+             all_clips: bool = typer.Option(False, "--all", help="One recording per clip with odometry"),
+             out: Optional[Path] = typer.Option(None, "--out", help="The .rrd file (with --all: its folder; default "
+                                                "W/view/<clip_id>.rrd, which the report links)"),
+             predictions: Optional[Path] = typer.Option(None, "--predictions", help="`evaluate --predictions` "
+                                                        "Parquet: the policy's waypoints beside the labels"),
+             quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar.")) -> None:
+    """A Rerun recording of a clip: images, cameras, trajectory, depth, tracks, labels, predictions, quality."""
+    from ..report.view import ViewError, write_all, write_recording
+
+    _require_workspace(workspace)
+    if all_clips == bool(clip):
+        fail("give one of --clip CLIP or --all")
+    ws = Workspace(workspace)
+    try:
+        if all_clips:
+            done = write_all(ws, out, predictions, progress=not quiet)
+            for cid, rec in done.items():
+                typer.echo(f"{cid}: {rec['error']}" if "error" in rec else
+                           f"{cid}: {rec['frames']} frames, {rec['rows']} rows -> {rec['path']}")
+            if not done or any("error" in r for r in done.values()):
+                fail("some clips have no recording" if done else "no clip has odometry", 1)
+        else:
+            rec = write_recording(ws, clip, out, predictions)
+            predicted = f", {rec['predicted']} predicted" if predictions else ""
+            typer.echo(f"{clip}: {rec['frames']} frames ({rec['posed']} posed), {rec['rows']} label rows{predicted} "
+                       f"-> {rec['path']} ({rec['bytes'] / 1e6:.1f} MB); open it with `rerun {rec['path']}`")
+    except ViewError as e:
+        fail(str(e))
 
 
 @app.command("inspect")

@@ -1,2 +1,2 @@
 """What happened, for people: the ledger as a table (inspect.py), the HTML report (site.py), its
-pictures (figures.py) and its templates (templates/)."""
+pictures (figures.py), its templates (templates/), and a clip in 3D as a Rerun recording (view.py)."""

@@ -36,6 +36,7 @@ import numpy as np
 
 from .. import __version__
 from .inspect import workspace_report
+from .view import view_path
 from .figures import (DEPTH_RANGE_M, THUMB_W, depth_colour, filter_png, overlay_video, png,  # noqa: F401
                              rectify_png, thumb, trajectory_png)
 from ..workspace import Workspace, atomic_write_bytes, read_json
@@ -125,18 +126,23 @@ def build_clip(ws: Workspace, clip: dict[str, Any], out: Path) -> dict[str, Any]
     files = [p for p in [cdir / "calib.json", cdir / "frames.json", ws.filter_result(cid), *ws.trajectories(cid),
                          ws.quality_path(cid), ws.rig_path(cid), ws.part_path(cid)] if p.is_file()]
     preview = _href(d / "index.html", cdir / "preview.png") if (cdir / "preview.png").is_file() else None
+    rrd = view_path(ws, cid)
+    recording = {"href": _href(d / "index.html", rrd) if rrd.is_file() else None, "path": ws.relative(rrd),
+                 "command": f"stereourban view --workspace {ws.root} --clip {cid}"}
     _write(d / "index.html", _render(
         "clip.html", 2, title=cid, clip_id=cid, stages=list(clip["stages"].items()),
         rotation=(calib.get("misalignment") or {}).get("euler_xyz_deg"),
         dy_p90=(calib.get("residual_dy_px") or {}).get("p90"), rig=clip.get("rig") or None, overlay=overlay,
-        pictures=pictures, preview=preview, files=[(_href(d / "index.html", p), ws.relative(p)) for p in files]))
+        pictures=pictures, preview=preview, recording=recording,
+        files=[(_href(d / "index.html", p), ws.relative(p)) for p in files]))
     return {"thumb": (d / "thumb.jpg").is_file(), "rows": len(rows)}
 
 
 def _clip_inputs(ws: Workspace, clip: dict[str, Any]) -> str:
     cid = clip["clip_id"]
     cdir = ws.clip_dir(cid)
-    files = sorted(cdir.glob("*")) + ws.trajectories(cid) + [ws.quality_path(cid), ws.rig_path(cid), ws.part_path(cid)]
+    files = sorted(cdir.glob("*")) + ws.trajectories(cid) + [ws.quality_path(cid), ws.rig_path(cid), ws.part_path(cid),
+                                                            view_path(ws, cid)]
     return _key(_stamp(files), clip["stages"])
 
 
