@@ -130,3 +130,20 @@ def test_the_pages_escape_what_they_show():
                                                       "scale_sigma_pct": 1}, overlay=None, pictures=[], preview=None,
                    recording={"href": None, "path": evil, "command": evil}, files=[("a'b.json", evil)])
     assert "<script>" not in page and page.count("&lt;script&gt;") >= 8 and "a&#39;b.json" in page
+
+
+def test_a_clip_the_filter_refused_shows_its_later_stages_as_upstream(built, tmp_path):
+    """Stages an item never reached (an earlier stage refused it) have a status and no reason:
+    the pages say "upstream" for them (the sample's filtered clip once broke the report)."""
+    from stereourban.ledger import Ledger
+
+    root = tmp_path / "ws"
+    shutil.copytree(built["ws"].root, root)
+    with Ledger(root / "ledger.sqlite") as led:
+        for stage in ("odometry", "shard"):
+            led.forget(stage, "walk2-c000")
+        led.record("filter", "walk2-c000", "walk2", "clip", "filtered", "not walking forward (speed 0.1 m/s)")
+    res = CliRunner().invoke(app, ["report", "--workspace", str(root), "--quiet"])
+    assert res.exit_code == 0, res.output
+    page = (root / "report" / "clips" / "walk2-c000" / "index.html").read_text()
+    assert page.count("class=upstream>upstream<") == 2 and "not walking forward" in page

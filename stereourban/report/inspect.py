@@ -54,7 +54,7 @@ def workspace_report(ws: Workspace, stages: list) -> dict[str, Any]:
                 if st is None:
                     # an item an earlier stage filtered or failed never reaches this one: not pending
                     stopped = video_stopped or any(x.get("status") in (FILTERED, FAILED) for x in it["stages"].values())
-                    st = it["stages"][name] = {"status": UPSTREAM if stopped else PENDING}
+                    st = it["stages"][name] = {"status": UPSTREAM if stopped else PENDING, "reason": ""}
                 counts.setdefault(name, {}).setdefault(st["status"], 0)
                 counts[name][st["status"]] += 1
             if kind == "video" and v["stages"].get(name, {}).get("status") in (FILTERED, FAILED):
