@@ -39,6 +39,10 @@ alternatives and the decode floor in the same run, as JSON (benchmarks/report.js
 - selfcal: the rig's self-calibration through the whole pipeline: six 960-px walks, each with its
   own lens misalignment, clean, with a camera's nuisances and streamed; scale error, ATE, the yaw
   against the truth and the stated uncertainty's coverage, off and on (data/bench/selfcal).
+- stereo_bias: the VO's stereo matches against the renderer's disparities on two of those walks
+  (no misalignment, range maps at every frame; data/bench/stereo_bias), and the VO's scale with
+  its own matches, the true ones, and the true ones plus noise kept by a cut on the noisy or the
+  true disparity: what the scale bias is made of.
 """
 
 from __future__ import annotations
@@ -101,8 +105,12 @@ def bench_decode_and_probe(video: Path) -> dict:
             "probe_s": round(pr, 2), "probe_over_decode": round(pr / decode, 3)}
 
 
+def stb_noise(report: dict) -> float:
+    return (report.get("stereo_bias") or {}).get("noise_px", 0.3)
+
+
 SECTIONS = ("rectify", "real_sources", "odometry", "shards", "scale_out", "policy", "synth", "report", "training",
-            "nuisances", "selfcal")
+            "nuisances", "selfcal", "stereo_bias")
 
 
 def main() -> None:
@@ -193,6 +201,10 @@ def main() -> None:
         from benchmarks import selfcal as sb
 
         report["selfcal"] = sb.bench()
+    if want("stereo_bias"):  # issue 27: what the VO's scale bias is made of
+        from benchmarks import stereo_bias as stb
+
+        report["stereo_bias"] = stb.bench()
     if want("training"):
         from benchmarks import training as tb
 
@@ -205,6 +217,15 @@ def main() -> None:
         print(line)
         lines.append(line)
 
+    for r in (report.get("stereo_bias") or {}).get("rows", []):
+        say(f"stereo_bias {r['walk']}: VO scale {r['real']['scale_pct']:+.3f} % with its own matches, "
+            f"{r['truth']['scale_pct']:+.3f} % with the true disparities; with truth + {stb_noise(report)} px noise "
+            f"{r['noisy_cut_noisy']['scale_pct']:+.3f} ± {r['noisy_cut_noisy'].get('scale_pct_std', 0):.3f} % cut on "
+            f"the noisy value, {r['noisy_cut_true']['scale_pct']:+.3f} ± {r['noisy_cut_true'].get('scale_pct_std', 0):.3f}"
+            " % cut on the true one")
+        for b in r["matches"]["bins"]:
+            say(f"  matches at d {b['d_px'][0]:g}-{b['d_px'][1]:g} px: n {b['n']}, mean {b['mean_px']:+.3f} px, median "
+                f"{b['median_px']:+.3f} px ({b['median_rel_pct']:+.2f} %), {b['over_half_px_pct']} % off by > 0.5 px")
     if report.get("selfcal"):
         from benchmarks.selfcal import lines as selfcal_lines
 

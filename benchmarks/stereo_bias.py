@@ -1,0 +1,147 @@
+"""Where the VO's scale bias on the pipeline beds comes from (issue 27): its stereo matches.
+
+Beds: selfcal walks rendered without lens misalignment, with the renderer's range maps at every
+frame (data/bench/stereo_bias, cached), through probe and rectify like any footage. On each:
+
+- the disparity error of the VO's own stereo matches (LK, its window and cut) against the truth,
+  by true disparity: mean, median, relative (err / d) and the share off by more than 0.5 px;
+- the VO run four times, its stereo matches being: its own (``real``); the truth (``truth``); the
+  truth plus 0.3 px of Gaussian noise, kept by the min-disparity cut on the noisy value
+  (``noisy_cut_noisy``, what a matcher does) or on the true one (``noisy_cut_true``, no
+  selection). The scale errors separate the VO's geometry (``truth``), the selection at the cut
+  (``noisy_cut_noisy`` - ``noisy_cut_true``) and the matcher's own errors (``real`` - the noisy runs).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+BEDS = Path("data/bench/stereo_bias")
+WALKS = ("turn-41", "crowd-42")
+NOISE_PX = 0.3
+SEEDS = (0, 1, 2, 3)
+BINS = [(0.0, 1.5), (1.5, 3.0), (3.0, 6.0), (6.0, 12.0), (12.0, 100.0)]
+
+
+def bed(walk: str) -> tuple[Path, Path]:
+    from benchmarks.rectify import rectified_bed
+    from benchmarks.selfcal import BASE, WALKS as SELFCAL
+    from stereourban.synth.video import SynthConfig
+
+    kw, _ = SELFCAL[walk]
+    name = f"{walk}-depth"
+    cfg = SynthConfig(**BASE, **kw, misalignment_deg=[0.0, 0.0, 0.0], depth_every_s=1.0 / BASE["fps"])
+    return rectified_bed(cfg, BEDS, name), BEDS / f"{name}.gt"
+
+
+class _Truth:
+    """The renderer's disparity at left rectified pixels, from the frame's range map."""
+
+    def __init__(self, K: np.ndarray, baseline_m: float, eye_px: int):
+        from stereourban.geometry.camera import Equirect
+
+        self.K, self.Kinv, self.B = K, np.linalg.inv(K), baseline_m
+        self.eye = Equirect(eye_px, eye_px, 180.0, 180.0)
+        self.range = None
+
+    def disparity(self, uv: np.ndarray) -> np.ndarray:
+        ray = np.c_[uv, np.ones(len(uv))] @ self.Kinv.T
+        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+        e = self.eye.project(ray)
+        h, w = self.range.shape
+        ui = np.clip(np.round(e[:, 0]).astype(int), 0, w - 1)
+        vi = np.clip(np.round(e[:, 1]).astype(int), 0, h - 1)
+        z = ray[:, 2] * self.range[vi, ui]  # inf (sky) -> disparity 0
+        return self.K[0, 0] * self.B / z
+
+
+def _load_range(gt: Path, frame_index: int) -> np.ndarray:
+    return np.load(gt / "depth" / f"{frame_index:06d}.npz")["left"].astype(np.float32)
+
+
+def match_errors(frames, K, baseline_m, gt: Path) -> dict:
+    """The VO's stereo matches of fresh corners on every 10th frame against the truth, by bin."""
+    from stereourban.odometry.stereo_vo import StereoVO
+    from stereourban.stages.odometry import OdometryConfig
+
+    vo, truth = StereoVO(K, baseline_m, OdometryConfig()), _Truth(K, baseline_m, 960)
+    d_true, err = [], []
+    for fi, _, left, right in frames[::10]:
+        truth.range = _load_range(gt, fi)
+        uv = vo._detect(left, np.zeros((0, 2)))
+        uv_r, ok = vo._stereo(left, right, uv)
+        dt = truth.disparity(uv[ok])
+        d_true.append(dt)
+        err.append((uv[ok, 0] - uv_r[ok, 0]) - dt)  # measured minus true
+    d_true, err = np.concatenate(d_true), np.concatenate(err)
+    fin = np.isfinite(d_true) & (d_true > 0)  # not the sky
+    d_true, err = d_true[fin], err[fin]
+    out = []
+    for lo, hi in BINS:
+        sel = (d_true >= lo) & (d_true < hi)
+        if sel.sum() >= 10:
+            e = err[sel]
+            out.append({"d_px": [lo, hi], "n": int(sel.sum()), "mean_px": round(float(e.mean()), 4),
+                        "median_px": round(float(np.median(e)), 4),
+                        "median_rel_pct": round(float(100 * np.median(e / d_true[sel])), 3),
+                        "over_half_px_pct": round(float(100 * np.mean(np.abs(e) > 0.5)), 1)})
+    return {"matches": int(len(err)), "bins": out}
+
+
+def vo_with(frames, K, baseline_m, row_time, gt: Path, matches: str, seed: int = 0) -> dict:
+    """The stage's VO with its stereo matches as ``matches`` says (see the module's docstring)."""
+    from benchmarks.odometry import accuracy_of
+    from stereourban.odometry.stereo_vo import StereoVO
+    from stereourban.stages.odometry import OdometryConfig
+
+    vo, truth = StereoVO(K, baseline_m, OdometryConfig(), row_time=row_time), _Truth(K, baseline_m, 960)
+    rng = np.random.default_rng(seed)
+
+    def stereo(left, right, uv, z=None):
+        if len(uv) == 0:
+            return np.zeros((0, 2)), np.zeros(0, bool)
+        d_true = truth.disparity(uv)
+        d = d_true + (rng.normal(0.0, NOISE_PX, len(uv)) if matches.startswith("noisy") else 0.0)
+        kept = d_true if matches == "noisy_cut_true" else d
+        ok = np.isfinite(d) & (kept > vo.s.min_disparity_px) & (d < 0.5 * left.shape[1])
+        return uv - np.c_[np.where(np.isfinite(d), d, 0.0), np.zeros(len(uv))], ok
+
+    if matches != "real":
+        vo._stereo = stereo
+    times = []
+    for fi, t, left, right in frames:
+        truth.range = _load_range(gt, fi)
+        res = vo.process(left, right, t)
+        if res.skipped:
+            continue
+        if not res.ok:
+            break
+        times.append(t)
+    acc = accuracy_of(times, vo.poses_wc()[: len(times)], gt / "left.tum")
+    return {"frames": len(times), "scale_pct": round(100 * (1 / acc["sim3_scale"] - 1), 3),
+            "ate_pct_of_length": round(acc["ate_se3_pct_of_length"], 3)}
+
+
+def bench(walks=WALKS) -> dict:
+    from stereourban.clips import RectifiedClip
+    from stereourban.stages.odometry import camera_of
+
+    rows = []
+    for walk in walks:
+        clip_dir, gt = bed(walk)
+        clip = RectifiedClip(clip_dir)
+        cal = clip.calib
+        K, row_time = camera_of(cal)
+        frames = list(clip.pairs(gray=True))
+        row = {"walk": walk, "matches": match_errors(frames, K, cal["baseline_m"], gt)}
+        for m in ("real", "truth"):
+            row[m] = vo_with(frames, K, cal["baseline_m"], row_time, gt, m)
+        for m in ("noisy_cut_noisy", "noisy_cut_true"):  # a noise draw moves the scale by tenths of a percent
+            runs = [vo_with(frames, K, cal["baseline_m"], row_time, gt, m, seed) for seed in SEEDS]
+            sc = [r["scale_pct"] for r in runs]
+            row[m] = {"scale_pct": round(float(np.mean(sc)), 3), "scale_pct_std": round(float(np.std(sc)), 3),
+                      "runs": runs}
+        rows.append(row)
+    return {"noise_px": NOISE_PX, "seeds": list(SEEDS), "rows": rows}
