@@ -219,7 +219,9 @@ def main() -> None:
 
     for r in (report.get("stereo_bias") or {}).get("rows", []):
         say(f"stereo_bias {r['walk']}: VO scale {r['real']['scale_pct']:+.3f} % with its own matches, "
-            f"{r['truth']['scale_pct']:+.3f} % with the true disparities; with truth + {stb_noise(report)} px noise "
+            f"{r['truth']['scale_pct']:+.3f} % with the true disparities, "
+            f"{r.get('truth_fit', {}).get('scale_pct', float('nan')):+.3f} % with those of the rig rectify left "
+            f"(yaw {r.get('fit_yaw_deg', float('nan')):+.4f} deg); with truth + {stb_noise(report)} px noise "
             f"{r['noisy_cut_noisy']['scale_pct']:+.3f} ± {r['noisy_cut_noisy'].get('scale_pct_std', 0):.3f} % cut on "
             f"the noisy value, {r['noisy_cut_true']['scale_pct']:+.3f} ± {r['noisy_cut_true'].get('scale_pct_std', 0):.3f}"
             " % cut on the true one")

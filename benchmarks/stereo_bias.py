@@ -3,9 +3,12 @@
 Beds: selfcal walks rendered without lens misalignment, with the renderer's range maps at every
 frame (data/bench/stereo_bias, cached), through probe and rectify like any footage. On each:
 
-- the disparity error of the VO's own stereo matches (LK, its window and cut) against the truth,
-  by true disparity: mean, median, relative (err / d) and the share off by more than 0.5 px;
-- the VO run four times, its stereo matches being: its own (``real``); the truth (``truth``); the
+- the disparity error of the VO's own stereo matches (LK, its window and cut) against the truth of
+  the views as rectified, by true disparity: mean, median, relative (err / d) and the share off by
+  more than 0.5 px;
+- the VO run with its stereo matches being: its own (``real``); the truth of an exact rig
+  (``truth``) or of the rig rectify's lens fit left in the views (``truth_fit``: the fit's own
+  residual yaw, since the beds have no misalignment); the
   truth plus 0.3 px of Gaussian noise, kept by the min-disparity cut on the noisy value
   (``noisy_cut_noisy``, what a matcher does) or on the true one (``noisy_cut_true``, no
   selection). The scale errors separate the VO's geometry (``truth``), the selection at the cut
@@ -37,12 +40,14 @@ def bed(walk: str) -> tuple[Path, Path]:
 
 
 class _Truth:
-    """The renderer's disparity at left rectified pixels, from the frame's range map."""
+    """The renderer's disparity at left rectified pixels, from the frame's range map: of an
+    exact rig, or (``R_res``) of the rig rectify left, whose right view is of R_res (X - B e_x)."""
 
-    def __init__(self, K: np.ndarray, baseline_m: float, eye_px: int):
+    def __init__(self, K: np.ndarray, baseline_m: float, eye_px: int, R_res: np.ndarray | None = None):
         from stereourban.geometry.camera import Equirect
 
         self.K, self.Kinv, self.B = K, np.linalg.inv(K), baseline_m
+        self.R = np.eye(3) if R_res is None else R_res
         self.eye = Equirect(eye_px, eye_px, 180.0, 180.0)
         self.range = None
 
@@ -53,20 +58,30 @@ class _Truth:
         h, w = self.range.shape
         ui = np.clip(np.round(e[:, 0]).astype(int), 0, w - 1)
         vi = np.clip(np.round(e[:, 1]).astype(int), 0, h - 1)
-        z = ray[:, 2] * self.range[vi, ui]  # inf (sky) -> disparity 0
-        return self.K[0, 0] * self.B / z
+        X = ray * self.range[vi, ui][:, None]  # inf (sky) -> disparity 0
+        with np.errstate(invalid="ignore"):
+            p = (X - np.array([self.B, 0.0, 0.0])) @ self.R.T @ self.K.T
+            u_r = np.where(np.isfinite(X[:, 2]), p[:, 0] / p[:, 2], uv[:, 0])
+        return uv[:, 0] - u_r
+
+
+def _fit_residual(calib: dict) -> np.ndarray:
+    """The right lens's rotation rectify left in the views (the beds have no misalignment, so the
+    fit itself): R_fit R_true^T with R_true = I."""
+    return np.asarray(calib["R_right_in_left"], float)
 
 
 def _load_range(gt: Path, frame_index: int) -> np.ndarray:
     return np.load(gt / "depth" / f"{frame_index:06d}.npz")["left"].astype(np.float32)
 
 
-def match_errors(frames, K, baseline_m, gt: Path) -> dict:
-    """The VO's stereo matches of fresh corners on every 10th frame against the truth, by bin."""
+def match_errors(frames, K, baseline_m, gt: Path, R_res: np.ndarray) -> dict:
+    """The VO's stereo matches of fresh corners on every 10th frame against the truth of the
+    views as rectified (their rig's residual rotation ``R_res`` included), by bin."""
     from stereourban.odometry.stereo_vo import StereoVO
     from stereourban.stages.odometry import OdometryConfig
 
-    vo, truth = StereoVO(K, baseline_m, OdometryConfig()), _Truth(K, baseline_m, 960)
+    vo, truth = StereoVO(K, baseline_m, OdometryConfig()), _Truth(K, baseline_m, 960, R_res)
     d_true, err = [], []
     for fi, _, left, right in frames[::10]:
         truth.range = _load_range(gt, fi)
@@ -90,13 +105,15 @@ def match_errors(frames, K, baseline_m, gt: Path) -> dict:
     return {"matches": int(len(err)), "bins": out}
 
 
-def vo_with(frames, K, baseline_m, row_time, gt: Path, matches: str, seed: int = 0) -> dict:
-    """The stage's VO with its stereo matches as ``matches`` says (see the module's docstring)."""
+def vo_with(frames, K, baseline_m, row_time, gt: Path, matches: str, seed: int = 0, R_res=None) -> dict:
+    """The stage's VO with its stereo matches as ``matches`` says (see the module's docstring);
+    ``R_res``: the rig the true matches are of (default: exact)."""
     from benchmarks.odometry import accuracy_of
     from stereourban.odometry.stereo_vo import StereoVO
     from stereourban.stages.odometry import OdometryConfig
 
-    vo, truth = StereoVO(K, baseline_m, OdometryConfig(), row_time=row_time), _Truth(K, baseline_m, 960)
+    vo = StereoVO(K, baseline_m, OdometryConfig(), row_time=row_time)
+    truth = _Truth(K, baseline_m, 960, R_res)
     rng = np.random.default_rng(seed)
 
     def stereo(left, right, uv, z=None):
@@ -125,6 +142,8 @@ def vo_with(frames, K, baseline_m, row_time, gt: Path, matches: str, seed: int =
 
 
 def bench(walks=WALKS) -> dict:
+    from scipy.spatial.transform import Rotation
+
     from stereourban.clips import RectifiedClip
     from stereourban.stages.odometry import camera_of
 
@@ -135,9 +154,12 @@ def bench(walks=WALKS) -> dict:
         cal = clip.calib
         K, row_time = camera_of(cal)
         frames = list(clip.pairs(gray=True))
-        row = {"walk": walk, "matches": match_errors(frames, K, cal["baseline_m"], gt)}
+        R_res = _fit_residual(cal)
+        yaw = float(np.degrees(Rotation.from_matrix(R_res).as_rotvec()[1]))
+        row = {"walk": walk, "fit_yaw_deg": round(yaw, 5), "matches": match_errors(frames, K, cal["baseline_m"], gt, R_res)}
         for m in ("real", "truth"):
             row[m] = vo_with(frames, K, cal["baseline_m"], row_time, gt, m)
+        row["truth_fit"] = vo_with(frames, K, cal["baseline_m"], row_time, gt, "truth", R_res=R_res)
         for m in ("noisy_cut_noisy", "noisy_cut_true"):  # a noise draw moves the scale by tenths of a percent
             runs = [vo_with(frames, K, cal["baseline_m"], row_time, gt, m, seed) for seed in SEEDS]
             sc = [r["scale_pct"] for r in runs]
