@@ -39,8 +39,11 @@ def view(ws: Workspace, entries) -> list[dict]:
     """Per clip with odometry: the recording's write time and size against the clip's pipeline
     time (its own filter, odometry and shard items, plus its video's download, probe and rectify
     items shared by the video's clips)."""
+    from stereourban.clips import RectifiedClip
+    from stereourban.report.view import clips_with_odometry, telemetry_off, write_recording
+
     try:
-        from stereourban.report.view import telemetry_off, write_recording
+        import rerun  # noqa: F401 - the [view] extra
     except ImportError:
         return []
     telemetry_off()
@@ -53,7 +56,7 @@ def view(ws: Workspace, entries) -> list[dict]:
         if e.kind == "clip":
             clips_of.setdefault(e.video_id, set()).add(e.item)
     out = []
-    for cid in sorted({p.name.split(".")[0] for p in ws.odometry_dir().glob("*.quality.csv")}):
+    for cid in clips_with_odometry(ws):
         own = [e for e in entries if e.item == cid]
         vid = own[0].video_id if own else ""
         share = sum(e.seconds for e in per_video.get(vid, [])) / max(len(clips_of.get(vid, ())), 1)
@@ -62,10 +65,7 @@ def view(ws: Workspace, entries) -> list[dict]:
         t0 = time.perf_counter()
         rec = write_recording(ws, cid, dest)
         dt = time.perf_counter() - t0
-        span = ws.clip_dir(cid) / "frames.json"
-        import json
-
-        ts = json.loads(span.read_text())["timestamp_s"]
+        ts = RectifiedClip(ws.clip_dir(cid)).frames["timestamp_s"]
         duration = ts[-1] - ts[0] if ts else 0.0
         out.append({"clip": cid, "clip_s": round(duration, 2), "frames": rec["frames"], "rows": rec["rows"],
                     "view_s": round(dt, 2), "pipeline_s": round(pipeline_s, 2), "share": round(dt / pipeline_s, 4),

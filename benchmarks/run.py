@@ -105,10 +105,6 @@ def bench_decode_and_probe(video: Path) -> dict:
             "probe_s": round(pr, 2), "probe_over_decode": round(pr / decode, 3)}
 
 
-def stb_noise(report: dict) -> float:
-    return (report.get("stereo_bias") or {}).get("noise_px", 0.3)
-
-
 SECTIONS = ("rectify", "real_sources", "odometry", "shards", "scale_out", "policy", "synth", "report", "training",
             "nuisances", "selfcal", "stereo_bias")
 
@@ -220,11 +216,10 @@ def main() -> None:
     for r in (report.get("stereo_bias") or {}).get("rows", []):
         say(f"stereo_bias {r['walk']}: VO scale {r['real']['scale_pct']:+.3f} % with its own matches, "
             f"{r['truth']['scale_pct']:+.3f} % with the true disparities, "
-            f"{r.get('truth_fit', {}).get('scale_pct', float('nan')):+.3f} % with those of the rig rectify left "
-            f"(yaw {r.get('fit_yaw_deg', float('nan')):+.4f} deg); with truth + {stb_noise(report)} px noise "
-            f"{r['noisy_cut_noisy']['scale_pct']:+.3f} ± {r['noisy_cut_noisy'].get('scale_pct_std', 0):.3f} % cut on "
-            f"the noisy value, {r['noisy_cut_true']['scale_pct']:+.3f} ± {r['noisy_cut_true'].get('scale_pct_std', 0):.3f}"
-            " % cut on the true one")
+            f"{r['truth_fit']['scale_pct']:+.3f} % with those of the rig rectify left (yaw {r['fit_yaw_deg']:+.4f} deg); "
+            f"with truth + {report['stereo_bias']['noise_px']} px noise {r['noisy_cut_noisy']['scale_pct']:+.3f} ± "
+            f"{r['noisy_cut_noisy']['scale_pct_std']:.3f} % cut on the noisy value, "
+            f"{r['noisy_cut_true']['scale_pct']:+.3f} ± {r['noisy_cut_true']['scale_pct_std']:.3f} % cut on the true one")
         for b in r["matches"]["bins"]:
             say(f"  matches at d {b['d_px'][0]:g}-{b['d_px'][1]:g} px: n {b['n']}, mean {b['mean_px']:+.3f} px, median "
                 f"{b['median_px']:+.3f} px ({b['median_rel_pct']:+.2f} %), {b['over_half_px_pct']} % off by > 0.5 px")

@@ -65,11 +65,6 @@ class _Truth:
         return uv[:, 0] - u_r
 
 
-def _fit_residual(calib: dict) -> np.ndarray:
-    """The right lens's rotation rectify left in the views (the beds have no misalignment, so the
-    fit itself): R_fit R_true^T with R_true = I."""
-    return np.asarray(calib["R_right_in_left"], float)
-
 
 def _load_range(gt: Path, frame_index: int) -> np.ndarray:
     return np.load(gt / "depth" / f"{frame_index:06d}.npz")["left"].astype(np.float32)
@@ -144,6 +139,7 @@ def vo_with(frames, K, baseline_m, row_time, gt: Path, matches: str, seed: int =
 def bench(walks=WALKS) -> dict:
     from scipy.spatial.transform import Rotation
 
+    from benchmarks.selfcal import true_residual_deg
     from stereourban.clips import RectifiedClip
     from stereourban.stages.odometry import camera_of
 
@@ -154,8 +150,9 @@ def bench(walks=WALKS) -> dict:
         cal = clip.calib
         K, row_time = camera_of(cal)
         frames = list(clip.pairs(gray=True))
-        R_res = _fit_residual(cal)
-        yaw = float(np.degrees(Rotation.from_matrix(R_res).as_rotvec()[1]))
+        residual_deg = true_residual_deg(clip_dir, gt)  # the beds have no misalignment: the fit's own
+        R_res = Rotation.from_rotvec(np.radians(residual_deg)).as_matrix()
+        yaw = float(residual_deg[1])
         row = {"walk": walk, "fit_yaw_deg": round(yaw, 5), "matches": match_errors(frames, K, cal["baseline_m"], gt, R_res)}
         for m in ("real", "truth"):
             row[m] = vo_with(frames, K, cal["baseline_m"], row_time, gt, m)

@@ -31,7 +31,8 @@ from .schema import (COLUMNS, PART_SCHEMA, SCENARIOS, SCHEMA, SCHEMA_VERSION, ch
 SHAPED = [c.name for c in COLUMNS if c.part and c.shape and c.shape != ("*",)] + ["clip_id", "timestamp_s"]
 
 __all__ = ["RECORD", "SCENARIOS", "SCHEMA", "SCHEMA_VERSION", "SPLITS", "geometry_differences", "label_geometry",
-           "label_stats", "pack", "read_dataset", "scenario_counts", "shard_files", "split_of", "write_part"]
+           "label_stats", "pack", "read_dataset", "read_part", "scenario_counts", "shard_files", "split_of",
+           "write_part"]
 
 RECORD = "_dataset.json"
 SPLITS = ("train", "val", "test")
@@ -43,6 +44,13 @@ def write_part(path: Path, rows: list[dict[str, Any]], compression_level: int = 
     table = pa.Table.from_pylist(rows, schema=PART_SCHEMA)
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd", compression_level=compression_level)
+
+
+def read_part(path: Path, columns: list[str]) -> list[dict[str, Any]]:
+    """One clip's rows (``columns`` of them) in time order; none where the clip has no part file."""
+    if not Path(path).is_file():
+        return []
+    return sorted(pq.read_table(path, columns=columns).to_pylist(), key=lambda r: r["timestamp_s"])
 
 
 def split_of(video_id: str, fractions: tuple[float, float, float], seed: int, val_videos: Iterable[str] = (),

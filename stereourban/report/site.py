@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
+from ..dataset.shards import read_part
 from .inspect import workspace_report
 from .view import view_path
 from .figures import (DEPTH_RANGE_M, THUMB_W, depth_colour, filter_png, overlay_video, png,  # noqa: F401
@@ -85,15 +86,8 @@ def _render(template: str, depth: int = 0, **context: Any) -> str:
 
 
 # --- clip pages -----------------------------------------------------------------------------
-def _rows(ws: Workspace, clip_id: str) -> list[dict[str, Any]]:
-    import pyarrow.parquet as pq
-
-    p = ws.part_path(clip_id)
-    if not p.is_file():
-        return []
-    cols = ["clip_id", "timestamp_s", "left_jpeg", "intrinsics", "pose", "up", "past_xy", "future_xy", "target_xy",
-            "arrived", "scenarios", "depth_png"]
-    return sorted(pq.read_table(p, columns=cols).to_pylist(), key=lambda r: r["timestamp_s"])
+ROW_COLUMNS = ["clip_id", "timestamp_s", "left_jpeg", "intrinsics", "pose", "up", "past_xy", "future_xy", "target_xy",
+               "arrived", "scenarios", "depth_png"]  # what the overlay draws
 
 
 def _href(out_file: Path, target: Path) -> str:
@@ -108,7 +102,7 @@ def build_clip(ws: Workspace, clip: dict[str, Any], out: Path) -> dict[str, Any]
     cdir = ws.clip_dir(cid)
     calib = read_json(cdir / "calib.json") if (cdir / "calib.json").is_file() else {}
     decision = read_json(ws.filter_result(cid)) if ws.filter_result(cid).is_file() else {}
-    rows = _rows(ws, cid)
+    rows = read_part(ws.part_path(cid), ROW_COLUMNS)
     odo = (clip["stages"].get("odometry") or {}).get("figures") or {}
     overlay = None
     if rows:

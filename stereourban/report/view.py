@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from ..dataset.shards import read_part
 from ..workspace import Workspace, atomic_path
 from .figures import DEPTH_RANGE_M  # the depth images' colour range: the report overlay's
 
@@ -80,15 +81,8 @@ def _segments(ws: Workspace, clip_id: str) -> dict[int, dict[float, np.ndarray]]
     return out
 
 
-def _rows(ws: Workspace, clip_id: str) -> list[dict[str, Any]]:
-    import pyarrow.parquet as pq
-
-    path = ws.part_path(clip_id)
-    if not path.is_file():
-        return []
-    cols = ["timestamp_s", "frame_index", "segment", "pose", "up", "intrinsics", "left_jpeg", "past_xy", "future_xy",
-            "target_xy", "arrived", "target_step", "scenarios", "depth_png", "depth_size", "tracks_xy", "tracks_vis"]
-    return sorted(pq.read_table(path, columns=cols).to_pylist(), key=lambda r: r["timestamp_s"])
+ROW_COLUMNS = ["timestamp_s", "frame_index", "segment", "pose", "up", "intrinsics", "left_jpeg", "past_xy", "future_xy",
+               "target_xy", "arrived", "target_step", "scenarios", "depth_png", "depth_size", "tracks_xy", "tracks_vis"]
 
 
 def _predictions(path: Path, clip_id: str) -> dict[float, tuple[np.ndarray, float]]:
@@ -220,7 +214,7 @@ def write_recording(ws: Workspace, clip_id: str, out: str | Path | None = None,
         raise ViewError(f"{clip_id}: no rectified clip in {ws.clip_dir(clip_id)} (run the stages first)")
     quality = _quality(ws, clip_id)
     segments = _segments(ws, clip_id)
-    rows = _rows(ws, clip_id)
+    rows = read_part(ws.part_path(clip_id), ROW_COLUMNS)
     preds = _predictions(Path(predictions), clip_id) if predictions else {}
     if predictions and not preds and require_predictions:
         raise ViewError(f"{predictions}: no prediction for clip {clip_id}")
@@ -237,21 +231,21 @@ def write_recording(ws: Workspace, clip_id: str, out: str | Path | None = None,
         rec = rr.RecordingStream(APP_ID, recording_id=f"{clip_id}")
         rec.save(str(tmp))
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Y_DOWN, static=True)  # the first left camera's axes
+        pinhole = rr.Pinhole(image_from_camera=K, resolution=size, camera_xyz=rr.ViewCoordinates.RDF,
+                             image_plane_distance=0.5)  # both eyes' (the views are rectified)
+        depth_pinhole = None
+        if rows and rows[0]["depth_size"]:
+            w, h = (int(v) for v in rows[0]["depth_size"])
+            dfx, dfy, dcx, dcy = _depth_intrinsics(rows[0], w, _jpeg_width(rows[0]["left_jpeg"]))
+            depth_pinhole = rr.Pinhole(focal_length=[dfx, dfy], principal_point=[dcx, dcy], resolution=[w, h],
+                                       camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.5)
         for k in segments:
             base = f"world/segment-{k}"
-            rec.log(f"{base}/camera/left", rr.Pinhole(image_from_camera=K, resolution=size,
-                                                      camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.5),
+            rec.log(f"{base}/camera/left", pinhole, static=True)
+            rec.log(f"{base}/camera/right", rr.Transform3D(translation=[cal["baseline_m"], 0.0, 0.0]), pinhole,
                     static=True)
-            rec.log(f"{base}/camera/right", rr.Transform3D(translation=[cal["baseline_m"], 0.0, 0.0]), static=True)
-            rec.log(f"{base}/camera/right", rr.Pinhole(image_from_camera=K, resolution=size,
-                                                       camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.5),
-                    static=True)
-            if rows and rows[0]["depth_size"]:
-                w, h = (int(v) for v in rows[0]["depth_size"])
-                dfx, dfy, dcx, dcy = _depth_intrinsics(rows[0], w, _jpeg_width(rows[0]["left_jpeg"]))
-                rec.log(f"{base}/camera/depth", rr.Pinhole(focal_length=[dfx, dfy], principal_point=[dcx, dcy],
-                                                           resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF,
-                                                           image_plane_distance=0.5), static=True)
+            if depth_pinhole is not None:
+                rec.log(f"{base}/camera/depth", depth_pinhole, static=True)
         path: dict[int, list[np.ndarray]] = {k: [] for k in segments}
         # a frame's pose by its time: the quality CSV numbers every tracked run, the TUM files only
         # the kept ones, so its segment numbers can differ from theirs
@@ -368,13 +362,18 @@ def read_recording(path: str | Path) -> dict[str, dict[str, list]]:
     return out
 
 
+def clips_with_odometry(ws: Workspace) -> list[str]:
+    """The clips the odometry stage wrote a quality file for: the ones a recording can be made of."""
+    return sorted({p.name.removesuffix(".quality.csv") for p in ws.odometry_dir().glob("*.quality.csv")})
+
+
 def write_all(ws: Workspace, out_dir: str | Path | None = None, predictions: str | Path | None = None,
               progress: bool = False) -> dict[str, dict[str, Any]]:
     """A recording per clip that has odometry into ``out_dir`` (default ``W/view/``): clip -> counts
     or {"error": reason}."""
     from tqdm import tqdm
 
-    clips = sorted({p.name.split(".")[0] for p in ws.odometry_dir().glob("*.quality.csv")})
+    clips = clips_with_odometry(ws)
     out_dir = Path(out_dir) if out_dir else ws.root / "view"
     done: dict[str, dict[str, Any]] = {}
     for cid in tqdm(clips, desc="view", unit="clip", disable=not progress):
