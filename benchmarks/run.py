@@ -38,11 +38,13 @@ alternatives and the decode floor in the same run, as JSON (benchmarks/report.js
   of them, the rolling-shutter model off and on (renders made once into data/bench/nuisance).
 - selfcal: the rig's self-calibration through the whole pipeline: six 960-px walks, each with its
   own lens misalignment, clean, with a camera's nuisances and streamed; scale error, ATE, the yaw
-  against the truth and the stated uncertainty's coverage, off and on (data/bench/selfcal).
+  against the truth and the stated uncertainty's coverage, off and on (data/bench/selfcal2: the
+  beds average 2 x 2 rays a pixel).
 - stereo_bias: the VO's stereo matches against the renderer's disparities on two of those walks
-  (no misalignment, range maps at every frame; data/bench/stereo_bias), and the VO's scale with
-  its own matches, the true ones, and the true ones plus noise kept by a cut on the noisy or the
-  true disparity: what the scale bias is made of.
+  (no misalignment, range maps at every frame; one ray a pixel and 2 x 2; data/bench/stereo_bias),
+  and the VO's scale with its own matches, the true ones, and the true ones plus noise kept by a
+  cut on the noisy or the true disparity, and self-calibrated free and with the yaw held at the
+  truth: what the scale bias is made of.
 """
 
 from __future__ import annotations
@@ -214,12 +216,18 @@ def main() -> None:
         lines.append(line)
 
     for r in (report.get("stereo_bias") or {}).get("rows", []):
-        say(f"stereo_bias {r['walk']}: VO scale {r['real']['scale_pct']:+.3f} % with its own matches, "
-            f"{r['truth']['scale_pct']:+.3f} % with the true disparities, "
+        real, tr = r["real"], r["real"]["tracked"]
+        say(f"stereo_bias {r['walk']} ({r['pixel_samples']}x{r['pixel_samples']} rays a pixel): VO scale "
+            f"{real['scale_pct']:+.3f} % with its own matches, {r['truth']['scale_pct']:+.3f} % with the true disparities, "
             f"{r['truth_fit']['scale_pct']:+.3f} % with those of the rig rectify left (yaw {r['fit_yaw_deg']:+.4f} deg); "
             f"with truth + {report['stereo_bias']['noise_px']} px noise {r['noisy_cut_noisy']['scale_pct']:+.3f} ± "
             f"{r['noisy_cut_noisy']['scale_pct_std']:.3f} % cut on the noisy value, "
             f"{r['noisy_cut_true']['scale_pct']:+.3f} ± {r['noisy_cut_true']['scale_pct_std']:.3f} % cut on the true one")
+        say(f"  tracked matches: {tr['off_pct']} % off by >= 0.3 px, the rest {tr['inlier_mean_px']:+.4f} ± "
+            f"{tr['inlier_sd_px']:.3f} px, swinging {tr['fraction_swing_px']:.4f} px with the disparity's fraction; "
+            f"self-calibrated scale {real['selfcal']['scale_pct']:+.3f} % (yaw error "
+            f"{real['selfcal']['yaw_error_deg']:+.5f} deg, sigma {real['selfcal']['yaw_sigma_deg']:.5f}), with the "
+            f"yaw held at the truth {real['selfcal_true_yaw']['scale_pct']:+.3f} %")
         for b in r["matches"]["bins"]:
             say(f"  matches at d {b['d_px'][0]:g}-{b['d_px'][1]:g} px: n {b['n']}, mean {b['mean_px']:+.3f} px, median "
                 f"{b['median_px']:+.3f} px ({b['median_rel_pct']:+.2f} %), {b['over_half_px_pct']} % off by > 0.5 px")

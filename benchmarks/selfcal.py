@@ -17,7 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-BEDS = Path("data/bench/selfcal")
+# the beds' renders average 2 x 2 rays per pixel (a sensor pixel's area): one ray per pixel aliases
+# fine texture differently in the two eyes, and that alone moved the scale by 0.2-0.4 % (see the
+# stereo_bias section of benchmarks/README.md); data/bench/selfcal holds the one-ray beds
+BEDS = Path("data/bench/selfcal2")
 # walk -> (synth settings, the right lens's misalignment XYZ degrees): turns both ways, crowds,
 # an s-curve around two obstacles, a straight street, so that nothing is tuned on one walk
 WALKS = {
@@ -35,7 +38,7 @@ CONDITIONS = {
                    white_balance_steps=2, eye_colour=EYE_COLOUR),
     "stream": dict(stream_mbps_4k=12.0),
 }
-BASE = dict(seconds=12.0, fps=10.0, eye_width=960, eye_height=960)
+BASE = dict(seconds=12.0, fps=10.0, eye_width=960, eye_height=960, pixel_samples=2)
 
 
 def bed(walk: str, condition: str) -> tuple[Path, Path]:

@@ -409,3 +409,40 @@ def test_each_clip_says_how_sure_its_scale_is(walk):
     assert fig["rig"] == rig["status"] and fig["scale_sigma_pct"] == rig["scale_sigma_pct"]
     clips = [c for v in workspace_report(ctx.workspace, GRAPH.stages)["videos"] for c in v["clips"]]
     assert next(c for c in clips if c["clip_id"] == "walk-c000")["rig"] == rig
+
+
+def test_the_self_calibration_sees_the_frames_between_keyframes_at_10_hz(walk):
+    """At 10 Hz (the rectified clip's rate) the keyframes (every 3rd frame) come at 3.3 Hz; the
+    frames between them add their tracked points' stereo matches to the self-calibration
+    (rig_observe_s = 0.1 s), which then holds every frame and states a tighter yaw; at 30 Hz the
+    keyframes are 10 Hz already."""
+    from stereourban.odometry.stereo_vo import StereoVO
+    from stereourban.stages.odometry import OdometryConfig, camera_of, rig_settings
+
+    _, ctx, _ = walk
+    clip = RectifiedClip(ctx.workspace.clip_dir("walk-c000"))
+    K, row_time = camera_of(clip.calib)
+    frames = [(t, left, right) for _, t, left, right in clip.pairs(gray=True)]
+    fits = {}
+    for every_s in (0.1, 0.0):
+        cfg = OdometryConfig(rig_observe_s=every_s)
+        vo = StereoVO(K, clip.calib["baseline_m"], cfg, row_time=row_time)
+        for t, left, right in frames:
+            assert vo.process(left, right, t).ok
+        before = vo.poses_wc()
+        fits[every_s] = fit = vo.self_calibrate(**rig_settings(cfg))
+        assert fit.status == "refined", fit.why
+        n_kf = len(vo.keyframes)
+        if every_s:
+            assert len(vo.extra) == len(vo.kf_of_frame) - n_kf > n_kf  # every frame observed
+            assert fit.record()["frames"] == fit.frames_used.sum() == len(vo.kf_of_frame)
+            after = vo.poses_wc()
+            moved = [not np.allclose(after[k.frame], before[k.frame]) for k in vo.extra]
+            assert all(moved)  # the observed frames took their refined poses
+        else:
+            assert not vo.extra and fit.record()["frames"] == n_kf
+    assert fits[0.1].sigma_deg[1] < 0.8 * fits[0.0].sigma_deg[1], (fits[0.1].sigma_deg, fits[0.0].sigma_deg)
+    vo30 = StereoVO(K, clip.calib["baseline_m"], OdometryConfig(), row_time=row_time)
+    for t, left, right in frames[:30]:
+        assert vo30.process(left, right, t / 3).ok  # the same frames on a 30 Hz clock
+    assert not vo30.extra and len(vo30.keyframes) >= 10  # nothing between keyframes is needed

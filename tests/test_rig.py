@@ -92,8 +92,15 @@ def test_a_keyframe_nothing_holds_keeps_the_vo_poses():
     T, X, of, op, ul, ur, hr = _walk(rng, np.radians([0.0, 0.004, 0.0]))
     lost = of == 10  # a keyframe whose matches all fell below the fit's disparity cut (a streamed walk's)
     fit = self_calibrate(K, B, T, X, *(a[~lost] for a in (of, op, ul, ur, hr)), min_disparity_px=0.0)
-    assert fit.status == "kept" and "keyframe 10 of 24 has 0 observations" in fit.why, fit.why
+    assert fit.status == "kept" and "frame 10 of 24 has 0 observations" in fit.why, fit.why
     assert np.array_equal(fit.poses_cw, T) and fit.record()["scale_sigma_pct"] is None  # plain JSON: no NaN
+    # the same frame between keyframes (optional, as the VO's observed frames are) is left out instead
+    optional = np.zeros(len(T), bool)
+    optional[[5, 10]] = True
+    fit = self_calibrate(K, B, T, X, *(a[~lost] for a in (of, op, ul, ur, hr)), optional=optional, min_disparity_px=0.0)
+    assert fit.status == "refined", fit.why
+    assert fit.frames_used.tolist() == [k != 10 for k in range(len(T))] and fit.record()["frames"] == len(T) - 1
+    assert np.array_equal(fit.poses_cw[10], T[10]) and not np.array_equal(fit.poses_cw[5], T[5])
 
 
 def test_the_disparity_offset_is_the_right_views_shift_by_the_lens_rotation():
@@ -109,3 +116,19 @@ def test_the_disparity_offset_is_the_right_views_shift_by_the_lens_rotation():
     ur = K @ Y / Y[2]
     d_meas = ul[0] - ur[0]
     assert np.isclose(d_meas + off[int(round(ul[1])), int(round(ul[0]))], 320 * B / 7.0, atol=2e-3)
+
+
+def test_a_walk_whose_tracks_break_is_kept_not_refined_with_a_floating_scale():
+    """After a break (no point seen on both sides, no stereo after it: a streamed walk's blurred
+    second), the second half's scale is free: the fit says so and keeps the VO's poses."""
+    rng = np.random.default_rng(6)
+    T, X, of, op, ul, ur, hr = _walk(rng, np.radians([0.0, 0.004, 0.0]))
+    first_side = np.zeros(len(X), bool)
+    first_side[op[of < 12]] = True
+    keep = (of < 12) | ~first_side[op]  # the points seen before frame 12 are never seen after it
+    first = np.full(len(X), len(T))
+    np.minimum.at(first, op[keep], of[keep])
+    hr = hr & ((of < 12) | (of == first[op]))  # and after it no stereo but the creating match (left out)
+    fit = self_calibrate(K, B, T, X, *(a[keep] for a in (of, op, ul, ur, hr)), min_disparity_px=0.0)
+    assert fit.status == "kept" and "does not hold the walk's scale together" in fit.why, fit.why
+    assert np.array_equal(fit.poses_cw, T)

@@ -309,3 +309,36 @@ def test_nuisance_settings_are_checked():
                 dict(eye_colour=[1.0, 1.0])):
         with pytest.raises(ConfigError):
             small(fps=30.0, **bad).validate()
+
+
+def test_pixel_samples_average_the_pixel_area():
+    """n x n rays per pixel give the pixel's mean colour (a sensor integrates its area) and the
+    range of the rays' mean inverse range; one ray per pixel aliases, the average does not."""
+    from stereourban.config import ConfigError
+    from stereourban.synth.video import eye_model, pixel_area
+
+    # a pixel half sky, half a wall at 2 m: the mean disparity is that of 4 m
+    rgb = np.zeros((2, 2, 3), np.float32)
+    rgb[0] = 1.0
+    rng = np.array([[np.inf, np.inf], [2.0, 2.0]], np.float32)
+    col, r = pixel_area(rgb, rng, 2)
+    assert col.shape == (1, 1, 3) and col[0, 0, 0] == pytest.approx(0.5)
+    assert r[0, 0] == pytest.approx(4.0)
+    assert np.isinf(pixel_area(rgb, np.full((2, 2), np.inf, np.float32), 2)[1]).all()
+    cfg = small()
+    assert eye_model(cfg, 2).width == 2 * eye_model(cfg).width
+    # the same view rendered both ways: the 2 x 2 image is the finer render's block mean, and it is
+    # smoother than the one-ray render of the same pixels (less aliasing of far texture)
+    scene, _ = make_scene(cfg)
+    _, left, _ = trajectory(cfg)
+    r = Renderer(scene)
+    one, _ = r.render(Equirect(160, 160), left[0], 0.0)
+    fine, fine_rng = r.render(Equirect(320, 320), left[0], 0.0)
+    avg, avg_rng = pixel_area(fine, fine_rng, 2)
+    assert avg.shape == one.shape and avg_rng.shape == one.shape[:2]
+    assert np.allclose(avg[10, 20], fine[20:22, 40:42].reshape(-1, 3).mean(0), atol=1e-6)
+    assert np.median(np.abs(avg - one)) < 0.03  # the same picture
+    hf = lambda img: float(np.abs(cv2.Laplacian(img.mean(-1), cv2.CV_32F)).mean())
+    assert hf(avg) < hf(one)
+    with pytest.raises(ConfigError, match="pixel_samples"):
+        small(pixel_samples=5).validate()

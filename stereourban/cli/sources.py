@@ -55,6 +55,8 @@ def synth_cmd(out_dir: Optional[Path] = typer.Argument(None, help="Folder for NA
               stream_mbps: float = typer.Option(0.0, "--stream-mbps", help="Re-encode as streamed: Mb/s at "
                                                 "3840x2160 30 fps, scaled to this size (YouTube 4K: 12-20)"),
               stream_codec: str = typer.Option("vp9", "--stream-codec", help="vp9 or av1"),
+              pixel_samples: int = typer.Option(1, "--pixel-samples", help="Rays per pixel side, averaged over "
+                                                "the pixel (a sensor's area; n x n the render time)"),
               jobs: int = typer.Option(2, "--jobs", "-j"), quiet: bool = QuietOpt) -> None:
     """Render a synthetic VR180 walking video with exact ground truth (and, on request, a real
     camera's nuisances: rolling shutter, blur, exposure and colour steps, a streaming re-encode)."""
@@ -76,7 +78,7 @@ def synth_cmd(out_dir: Optional[Path] = typer.Argument(None, help="Folder for NA
                       fov_deg=fov, meta=meta, container=container, codec=codec, pix_fmt=pix_fmt,
                       rolling_shutter_ms=rolling_shutter_ms, exposure_ms=exposure_ms, exposure_steps=exposure_steps,
                       white_balance_steps=white_balance_steps, eye_colour=colour, stream_mbps_4k=stream_mbps,
-                      stream_codec=stream_codec)
+                      stream_codec=stream_codec, pixel_samples=pixel_samples)
     try:
         cfg.validate()
     except ConfigError as e:

@@ -22,7 +22,7 @@ def estimate_readout(frames: list, K: np.ndarray, baseline_m: float, settings: V
 
     errors = []
     for ms in candidates_ms:
-        vo = StereoVO(K, baseline_m, replace(settings, rolling_shutter_ms=float(ms)), row_time=row_time)
+        vo = StereoVO(K, baseline_m, replace(settings, rolling_shutter_ms=float(ms), rig_observe_s=0.0), row_time=row_time)
         e = []
         for t, left, right in frames:
             res = vo.process(left, right, t)

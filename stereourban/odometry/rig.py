@@ -29,7 +29,9 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import csr_matrix
+from scipy.sparse import bmat as sparse_bmat
+from scipy.sparse import bsr_matrix, csr_matrix
+from scipy.sparse.linalg import splu
 from scipy.spatial.transform import Rotation
 
 from .ba import BLAS, Problem, huber, inv3, robust_cost, rotation_jacobian
@@ -49,11 +51,12 @@ class RigFit:
     scale_change_pct: float  # the refined keyframe centres' scale against the VO's, minus 1 (%)
     poses_cw: np.ndarray
     points: np.ndarray
-    keyframes: int
+    keyframes: int  # frames in the fit: keyframes and the frames between them it observed
     points_used: int
     observations: int
     reproj_px: float
     seconds: float = 0.0
+    frames_used: np.ndarray | None = None  # (F,) bool: the frames in the fit (an optional one may be left out)
 
     @property
     def sigma_deg(self) -> np.ndarray:
@@ -63,7 +66,7 @@ class RigFit:
         """The contract's rig.json fields (degrees, percent) and the figures behind them."""
         return {"status": self.status, "why": self.why, **rotation_fields(self.rotvec, self.cov),
                 "scale_sigma_pct": round(float(self.scale_sigma_pct), 4) if np.isfinite(self.scale_sigma_pct) else None,
-                "scale_change_pct": round(float(self.scale_change_pct), 4), "keyframes": self.keyframes,
+                "scale_change_pct": round(float(self.scale_change_pct), 4), "frames": self.keyframes,
                 "points": self.points_used, "observations": self.observations,
                 "reproj_px": round(float(self.reproj_px), 4)}  # no wall time: outputs are the same on every run
 
@@ -129,7 +132,8 @@ class _System:
         return res, dict(Hcc=Hcc, gc=gc, Hpp=Hpp, gp=gp, Hcp=Hcp, Hgg=Hgg, gg=gg, Hcg=Hcg, Hpg=Hpg)
 
     def reduced(self, N: dict, lam: float, prior_info: np.ndarray, prior_grad: np.ndarray):
-        """The camera + rig system with the points eliminated: (A, b, back-substitution pieces)."""
+        """The camera + rig system with the points eliminated: (A sparse (6F + 3)^2, b, the points'
+        inverse blocks for the back-substitution)."""
         F, P = self.F, self.P
         Hcc, Hpp, Hgg = N["Hcc"].copy(), N["Hpp"].copy(), N["Hgg"] + prior_info
         for H, m in ((Hcc, 6), (Hpp, 3)):
@@ -142,16 +146,16 @@ class _System:
         Yq = Hcp @ Hpp_inv[self.pair_p]  # (Q, 6, 3): Hcp Hpp^-1
         Ysp = csr_matrix((Yq.ravel(), (self.cp_rows, self.cp_cols)), shape=(6 * F, 3 * P))
         Hsp = csr_matrix((Hcp.ravel(), (self.cp_rows, self.cp_cols)), shape=(6 * F, 3 * P))
-        A = np.zeros((6 * F + 3, 6 * F + 3))
-        A[:6 * F, :6 * F] = -(Ysp @ Hsp.T).toarray()
-        for k in range(F):
-            A[6 * k:6 * k + 6, 6 * k:6 * k + 6] += Hcc[k]
+        # sparse: frames couple only through the points they share (a band along the walk) and
+        # through the rig (the last 3 rows and columns), so a factorisation grows with the frames,
+        # not with their cube (a 60 s clip at 10 Hz has 600 frames)
         Scg = N["Hcg"].copy()
         np.add.at(Scg, self.pair_f, -(Yq @ Hpg[self.pair_p]))
-        A[:6 * F, 6 * F:] = Scg.reshape(6 * F, 3)
-        A[6 * F:, :6 * F] = A[:6 * F, 6 * F:].T
         PinvG = Hpp_inv @ Hpg  # (P, 3, 3)
-        A[6 * F:, 6 * F:] = Hgg - np.einsum("pki,pkj->ij", Hpg, PinvG)
+        Agg = Hgg - np.einsum("pki,pkj->ij", Hpg, PinvG)
+        Acc = (bsr_matrix((Hcc, np.arange(F), np.arange(F + 1)), shape=(6 * F, 6 * F)) - Ysp @ Hsp.T).tocsr()
+        Acg = csr_matrix(Scg.reshape(6 * F, 3))
+        A = sparse_bmat([[Acc, Acg], [Acg.T, csr_matrix(Agg)]], format="csc")
         bc = N["gc"].copy()
         np.add.at(bc, self.pair_f, -(Yq @ gp[self.pair_p][:, :, None])[:, :, 0])
         bg = gg - np.einsum("pki,pk->i", PinvG, gp)
@@ -164,6 +168,12 @@ class _System:
         contrib = np.einsum("qji,qj->qi", N["Hcp"], dc[self.pair_f])  # Hcp^T dc per pair
         t -= np.asarray(self.pairs_by_point @ contrib)
         return (Hpp_inv @ t[:, :, None])[:, :, 0]
+
+
+def _solve(A, keep: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A[keep, keep]^-1 b for the sparse reduced system (the gauge's rows and columns left out)."""
+    idx = np.flatnonzero(keep)
+    return splu(A[idx][:, idx].tocsc()).solve(b)
 
 
 def _scale_gradient(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -195,9 +205,10 @@ def _centre_scale(T_new: np.ndarray, T_old: np.ndarray) -> float:
 
 def self_calibrate(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points: np.ndarray, obs_frame: np.ndarray,
                    obs_point: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray, has_right: np.ndarray,
-                   motion=None, prior_deg: float = 0.01, prior_mean: np.ndarray | None = None,
-                   sigma_inflation: float = 1.0, refined_ratio: float = 0.5, max_points: int = 8000,
-                   min_disparity_px: float = 3.0, min_path_m: float = 2.0, min_keyframe_obs: int = 10,
+                   motion=None, optional: np.ndarray | None = None, prior_deg: float = 0.01,
+                   prior_mean: np.ndarray | None = None, sigma_inflation: float = 1.0, refined_ratio: float = 0.5,
+                   max_points: int = 8000, min_disparity_px: float = 3.0, min_path_m: float = 2.0,
+                   min_keyframe_obs: int = 10, min_optional_obs: int = 40, max_scale_sigma_pct: float = 2.0,
                    huber_px: float = 1.0, reject_px: float = 3.0, rounds: int = 2, iterations: int = 10,
                    tol_rad: float = 2e-7) -> RigFit:
     """Adjust a segment's keyframes (world-to-camera (F, 4, 4), the first fixed), its points and
@@ -206,15 +217,36 @@ def self_calibrate(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points:
     standard deviation per angle; ``min_disparity_px``: the creating disparity a point needs to
     enter (below); ``min_path_m``: the least walk (keyframe centres) that can tell anything;
     ``min_keyframe_obs``: the fewest observations a keyframe needs in the fit, else nothing holds
-    the segment's chain there (a streamed walk's keyframes after a blur keep a handful). The
+    the segment's chain there (a streamed walk's keyframes after a blur keep a handful);
+    ``max_scale_sigma_pct``: a fit whose scale is less sure than this is kept (the tracks break:
+    the prior's 0.01 degrees alone is about 1.3 %);
+    ``optional`` (F,) bool: frames that are left out (their poses returned as given) when they
+    keep fewer than ``min_optional_obs`` (frames between keyframes: with few observations their
+    pose floats, and so the stated scale, which is that of every frame's centre). The
     status is "refined" when the posterior yaw's standard deviation is below ``refined_ratio`` of
     the prior's, else "kept" (the VO's poses returned)."""
     t0 = time.perf_counter()
     with BLAS.limit(limits=1, user_api="blas"):
-        fit = _self_calibrate(K, baseline, np.asarray(poses_cw, float), np.asarray(points, float), obs_frame, obs_point,
-                              uv_left, uv_right, has_right, motion, prior_deg, prior_mean, sigma_inflation, refined_ratio,
-                              max_points, min_disparity_px, min_path_m, min_keyframe_obs, huber_px, reject_px,
-                              rounds, iterations, tol_rad)
+        poses_cw = np.asarray(poses_cw, float)
+        used = np.ones(len(poses_cw), bool)
+        if optional is not None:
+            take = _select(len(points), obs_frame, obs_point, uv_left, uv_right, has_right, min_disparity_px,
+                           max_points)[3]
+            few = np.bincount(obs_frame[take], minlength=len(used)) < max(min_keyframe_obs, min_optional_obs)
+            used &= ~(np.asarray(optional, bool) & few)
+        keep_obs = used[obs_frame]
+        remap = np.cumsum(used) - 1
+        mo = None if motion is None else (motion[0][keep_obs], motion[1][keep_obs])
+        fit = _self_calibrate(K, baseline, poses_cw[used], np.asarray(points, float), remap[obs_frame[keep_obs]],
+                              obs_point[keep_obs], uv_left[keep_obs], uv_right[keep_obs], has_right[keep_obs], mo,
+                              prior_deg, prior_mean, sigma_inflation, refined_ratio, max_points, min_disparity_px,
+                              min_path_m, min_keyframe_obs, max_scale_sigma_pct, huber_px, reject_px, rounds,
+                              iterations, tol_rad)
+    if not used.all():
+        full = poses_cw.copy()
+        full[used] = fit.poses_cw
+        fit.poses_cw = full
+    fit.frames_used = used
     fit.seconds = time.perf_counter() - t0
     return fit
 
@@ -228,9 +260,34 @@ def _kept(why, poses_cw, points, prior_rad, prior_mean, F, P=0, n=0, reproj=floa
                   poses_cw, points, F, P, n, reproj)
 
 
+def _select(n_points, obs_frame, obs_point, uv_left, uv_right, has_right, min_disparity_px, max_points):
+    """The observations the fit takes: (each point's first frame, the points taken, their new ids
+    (-1: out), the observations taken, which of them have a right match that counts)."""
+    first = np.full(n_points, np.iinfo(np.int64).max)  # each point's first keyframe
+    np.minimum.at(first, obs_point, obs_frame)
+    is_first = obs_frame == first[obs_point]
+    d0 = np.full(n_points, -np.inf)
+    made = is_first & has_right
+    d0[obs_point[made]] = uv_left[made, 0] - uv_right[made, 0]
+    ok = d0[obs_point] >= min_disparity_px
+    has_right = has_right & ~is_first
+    # of those, the points seen from two keyframes or more (a one-keyframe point adds nothing to
+    # the rig: its depth absorbs any disparity offset), at most max_points, the longest tracks first
+    n_frames = np.bincount(obs_point[ok], minlength=n_points)
+    n_right = np.bincount(obs_point[ok & has_right], minlength=n_points)
+    cand = np.flatnonzero((n_frames >= 2) & (n_frames + n_right >= 3))
+    if len(cand) > max_points:
+        order = np.lexsort((cand, -n_frames[cand]))  # deterministic: longest first, then by id
+        cand = np.sort(cand[order[:max_points]])
+    new_id = np.full(n_points, -1)
+    new_id[cand] = np.arange(len(cand))
+    take = ok & (new_id[obs_point] >= 0)
+    return first, cand, new_id, take, has_right
+
+
 def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left, uv_right, has_right, motion,
                     prior_deg, prior_mean, sigma_inflation, refined_ratio, max_points, min_disparity_px, min_path_m,
-                    min_keyframe_obs, huber_px, reject_px, rounds, iterations, tol_rad) -> RigFit:
+                    min_keyframe_obs, max_scale_sigma_pct, huber_px, reject_px, rounds, iterations, tol_rad) -> RigFit:
     F = len(poses_cw)
     prior_rad = np.radians(prior_deg)
     w0 = np.zeros(3) if prior_mean is None else np.asarray(prior_mean, float)
@@ -246,32 +303,15 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     # beds). So the fit takes only points created at ``min_disparity_px`` or more here (walking
     # forward, their later disparities only grow, far above the VO's cut) and never the creating
     # match itself, which the selection conditions.
-    first = np.full(len(points), np.iinfo(np.int64).max)  # each point's first keyframe
-    np.minimum.at(first, obs_point, obs_frame)
-    is_first = obs_frame == first[obs_point]
-    d0 = np.full(len(points), -np.inf)
-    made = is_first & has_right
-    d0[obs_point[made]] = uv_left[made, 0] - uv_right[made, 0]
-    ok = d0[obs_point] >= min_disparity_px
-    has_right = has_right & ~is_first
-    # of those, the points seen from two keyframes or more (a one-keyframe point adds nothing to
-    # the rig: its depth absorbs any disparity offset), at most max_points, the longest tracks first
-    n_frames = np.bincount(obs_point[ok], minlength=len(points))
-    n_right = np.bincount(obs_point[ok & has_right], minlength=len(points))
-    cand = np.flatnonzero((n_frames >= 2) & (n_frames + n_right >= 3))
-    if len(cand) > max_points:
-        order = np.lexsort((cand, -n_frames[cand]))  # deterministic: longest first, then by id
-        cand = np.sort(cand[order[:max_points]])
+    first, cand, new_id, take, has_right = _select(len(points), obs_frame, obs_point, uv_left, uv_right, has_right,
+                                                   min_disparity_px, max_points)
     P = len(cand)
     if P < 50:
         return _kept(f"{P} points seen from two keyframes: too few to tell", poses_cw, points, prior_rad, prior_mean, F, P)
-    new_id = np.full(len(points), -1)
-    new_id[cand] = np.arange(P)
-    take = ok & (new_id[obs_point] >= 0)
     per_kf = np.bincount(obs_frame[take], minlength=F)
     weak = int(np.argmin(per_kf[1:])) + 1  # the gauge keyframe is held anyway
     if per_kf[weak] < min_keyframe_obs:  # its pose would float (measured: a 0.4 % ATE became 2.5 %)
-        return _kept(f"keyframe {weak} of {F} has {per_kf[weak]} observations in the fit (< {min_keyframe_obs}): "
+        return _kept(f"frame {weak} of {F} has {per_kf[weak]} observations in the fit (< {min_keyframe_obs}): "
                      "nothing holds the segment together there", poses_cw, points, prior_rad, prior_mean, F, P)
     mo = None if motion is None else (motion[0][take], motion[1][take])
     sysm = _System(K, baseline, obs_frame[take], new_id[obs_point[take]], uv_left[take], uv_right[take],
@@ -298,7 +338,7 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
             dw = Rotation.from_matrix(rot).as_rotvec() - w0
             A, b, Hpp_inv = sysm.reduced(N, lam, info, info @ dw)
             x = np.zeros(6 * F + 3)
-            x[keep] = np.linalg.solve(A[np.ix_(keep, keep)], b[keep])
+            x[keep] = _solve(A, keep, b[keep])
             dc, dg = x[:6 * F].reshape(F, 6), x[6 * F:]
             dp = sysm.back_substitute(N, Hpp_inv, dc, dg)
             R2 = Rotation.from_rotvec(dc[:, :3]).as_matrix() @ R
@@ -323,18 +363,26 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     w = huber(err, huber_px) * active
     res, N = sysm.normal(R, t, X, rot, w)
     A, _, _ = sysm.reduced(N, 0.0, info, np.zeros(3))
-    cov_all = np.linalg.inv(A[np.ix_(keep, keep)])
+    g = np.concatenate([_scale_gradient(R, t)[6:], np.zeros(3)])  # the rig's angles: no direct part
+    # only the rig's block of the inverse and g^T A^-1 g are needed: four solves, no inverse
+    rhs = np.zeros((int(keep.sum()), 4))
+    rhs[-3:, :3] = np.eye(3)
+    rhs[:, 3] = g
+    sol = _solve(A, keep, rhs)
     dof = max(2 * int(active.sum()) - (6 * (F - 1) + 3 * P + 3), 1)
     s2 = float(np.sum(w * np.sum(res**2, axis=1))) / dof * sigma_inflation**2
-    cov_all *= s2
-    cov = cov_all[-3:, -3:]
-    g = np.concatenate([_scale_gradient(R, t)[6:], np.zeros(3)])  # the rig's angles: no direct part
-    scale_sigma = 100.0 * float(np.sqrt(max(g @ cov_all @ g, 0.0)))
+    cov = s2 * sol[-3:, :3]
+    cov = 0.5 * (cov + cov.T)
+    scale_sigma = 100.0 * float(np.sqrt(max(s2 * float(g @ sol[:, 3]), 0.0)))
     out = np.tile(np.eye(4), (F, 1, 1))
     out[:, :3, :3], out[:, :3, 3] = R, t
     rotvec = Rotation.from_matrix(rot).as_rotvec()
     reproj = float(np.median(err[active])) if active.any() else float("nan")
     post, prior_sd = float(np.sqrt(cov[1, 1])), float(prior_rad)
+    if not scale_sigma <= max_scale_sigma_pct:  # worse than the prior's yaw alone (0.01 deg: ~1.3 %)
+        return _kept(f"the fit does not hold the walk's scale together: {scale_sigma:.3g} % at one sigma (> "
+                     f"{max_scale_sigma_pct:g} %; the tracks break somewhere)", poses_cw, points, prior_rad, prior_mean,
+                     F, P, int(active.sum()), reproj)
     if not post < refined_ratio * prior_sd:
         return _kept(f"the walk does not tell the yaw: {np.degrees(post):.4f} deg after, {prior_deg:g} deg before",
                      poses_cw, points, prior_rad, prior_mean, F, P, int(active.sum()), reproj,
@@ -349,7 +397,7 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
         Xc = (poses_cw[f, :3, :3] @ points[rest][:, :, None])[:, :, 0] + poses_cw[f, :3, 3]
         X_all[rest] = ((Xc - t[f])[:, None, :] @ R[f])[:, 0, :]
     change = 100.0 * (_centre_scale(out, poses_cw) - 1.0)
-    return RigFit("refined", f"{P} points over {F} keyframes", rotvec, cov, scale_sigma, change, out, X_all, F, P,
+    return RigFit("refined", f"{P} points over {F} frames", rotvec, cov, scale_sigma, change, out, X_all, F, P,
                   int(active.sum()), reproj)
 
 

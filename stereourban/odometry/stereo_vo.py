@@ -51,6 +51,12 @@ class VOSettings:
     keyframe_min_tracked: int = setting(250, at_least=0)  # or when fewer tracks are left
     keyframe_max_translation_m: float = setting(0.4, above=0)  # or when the camera moved this far
     bundle_adjustment: bool = True  # windowed stereo BA of the recent keyframes (odometry/ba.py)
+    # the rig's self-calibration sees the segment this often (s): a frame between keyframes this
+    # long after the last one seen adds its tracked points' stereo matches to it (not to the
+    # windowed BA). Keyframes every 3 frames are 3.3 Hz on rectify's 10 Hz clips, 10 Hz at 30 Hz:
+    # the yaw's standard deviation falls with the observations (0.0018 -> 0.0009 degrees on the
+    # benchmark's 12 s walks at 10 Hz)
+    rig_observe_s: float = setting(0.1, at_least=0)
     ba_window: int = setting(6, at_least=2)  # keyframes in the window (the oldest is held fixed)
     # the sensor's readout (top row to bottom row), ms; 0 = a global shutter. Each feature is then
     # seen at its row's time through the frame's motion (first order) in the pose and the BA
@@ -82,6 +88,7 @@ class _Keyframe:
     twist: np.ndarray  # the camera's motion at the keyframe (rad/s, m/s, camera frame)
     tau: np.ndarray  # each observation's row time, seconds from the frame's pose
     new: tuple = ()  # (ids, left px, right px) of the stereo points triangulated here
+    extra: bool = False  # a frame between keyframes seen by the rig's self-calibration only
 
 
 class StereoVO:
@@ -102,7 +109,11 @@ class StereoVO:
         self.track_ids = np.zeros(0, int)
         self.track_uv = np.zeros((0, 2), np.float32)
         self.keyframes: list[_Keyframe] = []
+        self.extra: list[_Keyframe] = []  # frames between keyframes for the self-calibration (T_cw unused: self.rel)
+        # (OdometryConfig's switch; a bare VOSettings has none and records them)
+        self.observe = self.s.rig_observe_s > 0 and getattr(self.s, "self_calibrate", True)
         self.kf_of_frame: list[int] = []  # per frame: its reference keyframe's index
+        self.frame_t: list[float] = []  # per frame: its time (s)
         self.rel: list[np.ndarray] = []  # per frame: T_cw(frame) relative to its keyframe's T_cw
         self.prev_left: np.ndarray | None = None
         self.last_T_cw = np.eye(4)
@@ -199,6 +210,19 @@ class StereoVO:
                                         self._tau(uv_l), (ids, new_uv, nr) if len(new_uv) else ()))
         self._place_new(self.keyframes[-1])  # with the backward difference; again once the next frame is in
 
+    def _last_seen_t(self) -> float:
+        """The time of the latest keyframe or extra frame."""
+        last = max(self.keyframes[-1].frame, self.extra[-1].frame if self.extra else -1)
+        return self.frame_t[last]
+
+    def _add_extra(self, frame: int, t: float, T_cw: np.ndarray, left: np.ndarray, right: np.ndarray) -> None:
+        """A frame's tracked points matched into its right view for the self-calibration."""
+        z = self.points[self.track_ids] @ T_cw[2, :3] + T_cw[2, 3]
+        uv_r, ok_r = self._stereo(left, match_brightness(right, left), self.track_uv, z)
+        uv_l = self.track_uv.astype(float).copy()
+        self.extra.append(_Keyframe(frame, T_cw.copy(), self.track_ids.copy(), uv_l, np.where(ok_r[:, None], uv_r, 0.0),
+                                    ok_r.copy(), self.twist.copy(), self._tau(uv_l), extra=True))
+
     def _observations(self, kfs: list[_Keyframe]):
         """The keyframes' observations as the adjustments take them: the points' ids, and per
         observation its keyframe, point (index into the ids), pixels and rolling-shutter motion."""
@@ -284,6 +308,7 @@ class StereoVO:
             if len(self.track_ids) < self.s.min_inliers:
                 return FrameResult(False, f"only {len(self.track_ids)} stereo features at the start")
             self.kf_of_frame.append(0)
+            self.frame_t.append(t)
             self.rel.append(np.eye(4))
             self.history.append((t, np.eye(4)))
             return FrameResult(True, tracked=len(self.track_ids), inliers=len(self.track_ids), reproj_px=0.0, keyframe=True)
@@ -330,6 +355,8 @@ class StereoVO:
         moved = float(np.linalg.norm(_inv(T_cw)[:3, 3] - _inv(kf.T_cw)[:3, 3]))  # camera centres, metres
         is_kf = (since >= self.s.keyframe_every or len(self.track_ids) < self.s.keyframe_min_tracked
                  or moved > self.s.keyframe_max_translation_m)
+        if not is_kf and self.observe and t - self._last_seen_t() >= self.s.rig_observe_s - 1e-6:
+            self._add_extra(frame, t, T_cw, left, right)
         if is_kf:
             self._add_keyframe(frame, T_cw, left, right)
             if self.s.bundle_adjustment:
@@ -337,23 +364,33 @@ class StereoVO:
                 self.last_T_cw = self.keyframes[-1].T_cw.copy()
                 self.history[-1] = (t, self.last_T_cw)
         self.kf_of_frame.append(len(self.keyframes) - 1)
+        self.frame_t.append(t)
         self.rel.append(T_cw @ _inv(self.keyframes[-1].T_cw) if not is_kf else np.eye(4))
         return FrameResult(True, tracked=len(ids), inliers=n_in, reproj_px=reproj, keyframe=is_kf)
 
     def self_calibrate(self, **settings) -> RigFit:
-        """The rig's self-calibration over every keyframe of the segment so far (odometry/rig.py);
-        when refined, the keyframes and points take the refined values and the frames between
-        keyframes keep their place relative to theirs, their motion scaled as the centres were."""
-        ids, of, op, ul, ur, hr, motion = self._observations(self.keyframes)
-        fit = self_calibrate(self.K, self.B, np.stack([k.T_cw for k in self.keyframes]), self.points[ids], of, op,
-                             ul, ur, hr, motion=motion, **settings)
+        """The rig's self-calibration over every keyframe of the segment so far and the frames
+        between them it observes (``rig_observe_s``; odometry/rig.py). When refined, the keyframes
+        and points take the refined values, so do the observed frames (relative to their
+        keyframes), and the other frames keep their place relative to theirs, their motion scaled
+        as the centres were."""
+        frames = sorted(self.keyframes + self.extra, key=lambda k: k.frame)
+        poses = np.stack([k.T_cw if not k.extra else self.rel[k.frame] @ self.keyframes[self.kf_of_frame[k.frame]].T_cw
+                          for k in frames])
+        ids, of, op, ul, ur, hr, motion = self._observations(frames)
+        fit = self_calibrate(self.K, self.B, poses, self.points[ids], of, op, ul, ur, hr, motion=motion,
+                             optional=np.array([k.extra for k in frames]), **settings)
         if fit.status == "refined":
-            for k, T in zip(self.keyframes, fit.poses_cw):
-                k.T_cw = T
+            for k, T in zip(frames, fit.poses_cw):
+                if not k.extra:
+                    k.T_cw = T
             self.points[ids] = fit.points
             s = 1.0 + fit.scale_change_pct / 100.0
             for rel in self.rel:
                 rel[:3, 3] *= s
+            for k, T, used in zip(frames, fit.poses_cw, fit.frames_used):
+                if k.extra and used:
+                    self.rel[k.frame] = T @ _inv(self.keyframes[self.kf_of_frame[k.frame]].T_cw)
         return fit
 
     def poses_wc(self) -> np.ndarray:

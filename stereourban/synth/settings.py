@@ -35,6 +35,9 @@ class SynthConfig:
     crf: int = 20
     gop_s: float = 2.0  # keyframe interval, like typical uploads (x264's default would be 250 frames)
     noise_sigma: float = 1.5  # sensor noise, 8-bit levels
+    # rays per pixel side: n x n rays averaged over the pixel's area, as a sensor pixel integrates
+    # its light (1: one ray at the centre, which aliases fine texture differently in the two eyes)
+    pixel_samples: int = 1
     depth_every_s: float = 1.0  # ground-truth range maps every this many seconds (0: none)
     projection: str = "equirect"  # equirect (180 x 180 half-equirect eyes) or fisheye (equidistant, fov_deg)
     fov_deg: float = 190.0  # fisheye field of view
@@ -67,6 +70,8 @@ class SynthConfig:
             raise ConfigError(f"unknown layout {self.layout!r} (choose from {', '.join(LAYOUTS)})")
         if self.seconds <= 0 or self.fps <= 0:
             raise ConfigError("seconds and fps must be positive")
+        if not 1 <= self.pixel_samples <= 4:
+            raise ConfigError(f"pixel_samples {self.pixel_samples} is outside 1-4 (rays per pixel side)")
         if self.eye_width < 16 or self.eye_height < 16 or self.eye_width % 2 or self.eye_height % 2:
             raise ConfigError("eye sizes must be even and at least 16 px (H.264 needs even sizes)")
         if len(self.misalignment_deg) != 3:

@@ -132,7 +132,8 @@ def _init_worker(cfg_dict: dict) -> None:
     times, left, right = trajectory(cfg)
     left, right = render_poses(cfg, left, right)
     eye = eye_model(cfg)
-    _W.update(cfg=cfg, renderer=Renderer(scene), times=times, left=left, right=right, eye=eye,
+    _W.update(cfg=cfg, renderer=Renderer(scene), times=times, left=left, right=right,
+              eye=eye_model(cfg, cfg.pixel_samples),  # the rays; `inside` and the output are at the eye's size
               inside=eye.inside() if isinstance(eye, Fisheye) else None, gains=colour_gains(cfg, times))
     if cfg.sub_frame:
         ft, fl = fine_poses(cfg)
@@ -175,11 +176,25 @@ def colour_gains(cfg: SynthConfig, times: np.ndarray) -> np.ndarray | None:
     return out
 
 
-def eye_model(cfg: SynthConfig):
-    """The camera model every eye is rendered with."""
+def eye_model(cfg: SynthConfig, samples: int = 1):
+    """The camera model every eye is rendered with; ``samples``: per pixel side (the grid of rays
+    that ``pixel_area`` averages)."""
     if cfg.projection == "fisheye":
-        return Fisheye(cfg.eye_width, cfg.eye_height, cfg.fov_deg)
-    return Equirect(cfg.eye_width, cfg.eye_height, 180.0, 180.0)
+        return Fisheye(cfg.eye_width * samples, cfg.eye_height * samples, cfg.fov_deg)
+    return Equirect(cfg.eye_width * samples, cfg.eye_height * samples, 180.0, 180.0)
+
+
+def pixel_area(rgb: np.ndarray, range_m: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """An image rendered with n x n rays per pixel at the pixel's size: the rays' mean colour, and
+    the range of their mean inverse range (what a matcher of the averaged pixel sees: the mean
+    disparity; inf where every ray saw the sky)."""
+    if n == 1:
+        return rgb, range_m
+    h, w = rgb.shape[0] // n, rgb.shape[1] // n
+    col = rgb.reshape(h, n, w, n, 3).mean(axis=(1, 3), dtype=np.float32)
+    with np.errstate(divide="ignore"):
+        inv = (1.0 / range_m).reshape(h, n, w, n).mean(axis=(1, 3), dtype=np.float32)
+        return col, np.where(inv > 0, 1.0 / inv, np.inf).astype(np.float32)
 
 
 def _render_frame(i: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
@@ -196,6 +211,7 @@ def _render_frame(i: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | N
             rgb, rng_m = _exposed(r, k, t)
         else:
             rgb, rng_m = r.render(_W["eye"], pose, t)
+        rgb, rng_m = pixel_area(rgb, rng_m, cfg.pixel_samples)
         if cfg.mirror:
             rgb, rng_m = rgb[:, ::-1], rng_m[:, ::-1]
         if _W["inside"] is not None:  # a fisheye lens images a circle; the rest of the sensor is dark
