@@ -27,6 +27,7 @@ the disparity's fractional part, and that alone is a few tenths of a percent of 
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import numpy as np
@@ -164,15 +165,11 @@ def vo_with(frames, K, baseline_m, row_time, gt: Path, matches: str, seed: int =
         from scipy.spatial.transform import Rotation
 
         true_w = Rotation.from_matrix(np.eye(3) if R_res is None else R_res).as_rotvec()
-        state = (vo.points.copy(), [k.T_cw.copy() for k in vo.keyframes], [r.copy() for r in vo.rel])
         held = dict(prior_mean=true_w, prior_deg=1e-6, refined_ratio=2.0)  # the yaw as good as known
         for name, extra in (("selfcal", {}), ("selfcal_true_yaw", held)):
-            vo.points = state[0].copy()
-            for k, T in zip(vo.keyframes, state[1]):
-                k.T_cw = T.copy()
-            vo.rel = [r.copy() for r in state[2]]
-            fit = vo.self_calibrate(**{**rig_settings(cfg), **extra})
-            a = accuracy_of(times, vo.poses_wc()[: len(times)], gt / "left.tum")
+            fitted = copy.deepcopy(vo)  # each fit from the VO's own segment (a refined fit moves it)
+            fit = fitted.self_calibrate(**{**rig_settings(cfg), **extra})
+            a = accuracy_of(times, fitted.poses_wc()[: len(times)], gt / "left.tum")
             out[name] = {"status": fit.status, "scale_pct": round(100 * (1 / a["sim3_scale"] - 1), 3),
                          "ate_pct_of_length": round(a["ate_se3_pct_of_length"], 3),
                          "yaw_error_deg": round(float(np.degrees(fit.rotvec[1] - true_w[1])), 5),

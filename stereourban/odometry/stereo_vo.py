@@ -113,7 +113,7 @@ class StereoVO:
         # (OdometryConfig's switch; a bare VOSettings has none and records them)
         self.observe = self.s.rig_observe_s > 0 and getattr(self.s, "self_calibrate", True)
         self.kf_of_frame: list[int] = []  # per frame: its reference keyframe's index
-        self.frame_t: list[float] = []  # per frame: its time (s)
+        self.seen_t = -np.inf  # the time of the latest keyframe or observed frame between keyframes
         self.rel: list[np.ndarray] = []  # per frame: T_cw(frame) relative to its keyframe's T_cw
         self.prev_left: np.ndarray | None = None
         self.last_T_cw = np.eye(4)
@@ -210,12 +210,7 @@ class StereoVO:
                                         self._tau(uv_l), (ids, new_uv, nr) if len(new_uv) else ()))
         self._place_new(self.keyframes[-1])  # with the backward difference; again once the next frame is in
 
-    def _last_seen_t(self) -> float:
-        """The time of the latest keyframe or extra frame."""
-        last = max(self.keyframes[-1].frame, self.extra[-1].frame if self.extra else -1)
-        return self.frame_t[last]
-
-    def _add_extra(self, frame: int, t: float, T_cw: np.ndarray, left: np.ndarray, right: np.ndarray) -> None:
+    def _add_extra(self, frame: int, T_cw: np.ndarray, left: np.ndarray, right: np.ndarray) -> None:
         """A frame's tracked points matched into its right view for the self-calibration."""
         z = self.points[self.track_ids] @ T_cw[2, :3] + T_cw[2, 3]
         uv_r, ok_r = self._stereo(left, match_brightness(right, left), self.track_uv, z)
@@ -308,7 +303,7 @@ class StereoVO:
             if len(self.track_ids) < self.s.min_inliers:
                 return FrameResult(False, f"only {len(self.track_ids)} stereo features at the start")
             self.kf_of_frame.append(0)
-            self.frame_t.append(t)
+            self.seen_t = t
             self.rel.append(np.eye(4))
             self.history.append((t, np.eye(4)))
             return FrameResult(True, tracked=len(self.track_ids), inliers=len(self.track_ids), reproj_px=0.0, keyframe=True)
@@ -355,8 +350,11 @@ class StereoVO:
         moved = float(np.linalg.norm(_inv(T_cw)[:3, 3] - _inv(kf.T_cw)[:3, 3]))  # camera centres, metres
         is_kf = (since >= self.s.keyframe_every or len(self.track_ids) < self.s.keyframe_min_tracked
                  or moved > self.s.keyframe_max_translation_m)
-        if not is_kf and self.observe and t - self._last_seen_t() >= self.s.rig_observe_s - 1e-6:
-            self._add_extra(frame, t, T_cw, left, right)
+        observed = not is_kf and self.observe and t - self.seen_t >= self.s.rig_observe_s - 1e-6
+        if observed:
+            self._add_extra(frame, T_cw, left, right)
+        if is_kf or observed:
+            self.seen_t = t
         if is_kf:
             self._add_keyframe(frame, T_cw, left, right)
             if self.s.bundle_adjustment:
@@ -364,7 +362,6 @@ class StereoVO:
                 self.last_T_cw = self.keyframes[-1].T_cw.copy()
                 self.history[-1] = (t, self.last_T_cw)
         self.kf_of_frame.append(len(self.keyframes) - 1)
-        self.frame_t.append(t)
         self.rel.append(T_cw @ _inv(self.keyframes[-1].T_cw) if not is_kf else np.eye(4))
         return FrameResult(True, tracked=len(ids), inliers=n_in, reproj_px=reproj, keyframe=is_kf)
 
