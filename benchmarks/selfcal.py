@@ -7,7 +7,8 @@ self-calibration off and on: the scale error and ATE against the renderer's trut
 yaw against the truth's residual, and whether the stated 2-sigma covers the measured scale
 error. Conditions: clean; a camera (25-30 ms rolling shutter, 6-8 ms exposure, exposure and
 white-balance steps, a colour gap between the eyes); a streaming re-encode (VP9 at 12 Mb/s for
-4K, 2 s keyframes). Beds are rendered once into data/bench/selfcal (cached)."""
+4K, 2 s keyframes) of 960-px eyes, and of 1920-px eyes (4K-stream size, three walks). Beds are
+rendered once into data/bench/selfcal2 (cached)."""
 
 from __future__ import annotations
 
@@ -37,8 +38,17 @@ CONDITIONS = {
     "camera": dict(rolling_shutter_ms=25.0, exposure_ms=6.0, exposure_samples=3, exposure_steps=3,
                    white_balance_steps=2, eye_colour=EYE_COLOUR),
     "stream": dict(stream_mbps_4k=12.0),
+    # the issue's 4K-stream size: 1920-px eyes (one ray a pixel: rectify's view reads the eye at
+    # about half its resolution, which averages like the 2 x 2 rays at 960 px, at the same cost)
+    "stream1920": dict(stream_mbps_4k=12.0, eye_width=1920, eye_height=1920, pixel_samples=1),
 }
 BASE = dict(seconds=12.0, fps=10.0, eye_width=960, eye_height=960, pixel_samples=2)
+# the walks of a condition (default every one): a 1920-px stream bed costs twice a 960-px one
+CONDITION_WALKS = {"stream1920": ("turn-41", "crowd-42", "scurve-44")}
+
+
+def walks_of(condition: str) -> tuple[str, ...]:
+    return CONDITION_WALKS.get(condition, tuple(WALKS))
 
 
 def bed(walk: str, condition: str) -> tuple[Path, Path]:
@@ -48,17 +58,17 @@ def bed(walk: str, condition: str) -> tuple[Path, Path]:
 
     kw, mis = WALKS[walk]
     name = f"{walk}-{condition}"
-    clip_dir = rectified_bed(SynthConfig(**BASE, **kw, **CONDITIONS[condition], misalignment_deg=mis), BEDS, name)
+    clip_dir = rectified_bed(SynthConfig(**{**BASE, **CONDITIONS[condition]}, **kw, misalignment_deg=mis), BEDS, name)
     return clip_dir, BEDS / f"{name}.gt"
 
 
 # the readout the model is told per condition (the camera's 25 ms; 0: a global shutter)
-READOUT_MS = {"clean": 0.0, "camera": 25.0, "stream": 0.0}
+READOUT_MS = {"clean": 0.0, "camera": 25.0, "stream": 0.0, "stream1920": 0.0}
 
 
 def make_beds(conditions=tuple(CONDITIONS)) -> None:
     for cond in conditions:
-        for walk in WALKS:
+        for walk in walks_of(cond):
             t0 = time.perf_counter()
             bed(walk, cond)
             print(f"bed {walk}-{cond}: {time.perf_counter() - t0:.0f} s", flush=True)
@@ -71,7 +81,7 @@ def bench(conditions=tuple(CONDITIONS)) -> dict:
 
     rows = []
     for cond in conditions:
-        for walk in WALKS:
+        for walk in walks_of(cond):
             clip_dir, gt = bed(walk, cond)
             frames = [(t, left, right) for _, t, left, right in RectifiedClip(clip_dir).pairs(gray=True)]
             for ms in dict.fromkeys([0.0, READOUT_MS[cond]]):

@@ -63,6 +63,13 @@ def test_trajectory_is_metric_and_follows_the_tum_conventions(walk):
     assert r["scale_error_pct"] < 2.0, r
     q = (ctx.workspace.odometry_dir() / "walk-c000.quality.csv").read_text().splitlines()
     assert q[0] == "timestamp_s,segment,tracked,inliers,inlier_ratio,reproj_px,keyframe,event" and len(q) == 61
+    # the one reader gives its columns' types: the first frame is the segment's first keyframe
+    from stereourban.odometry.quality import read_quality
+
+    rows = read_quality(ctx.workspace.odometry_dir() / "walk-c000.quality.csv")
+    assert [r["timestamp_s"] for r in rows] == pytest.approx(np.arange(60) / 10.0)
+    assert rows[0]["segment"] == 1 and rows[0]["keyframe"] == 1 and rows[0]["event"] == ""
+    assert all(isinstance(r["tracked"], int) and 0 < r["inlier_ratio"] <= 1 for r in rows[1:])
 
 
 @pytest.mark.parametrize("baseline", [0.060])  # (0.065 behaves alike: one case keeps the suite short)
@@ -349,6 +356,28 @@ def test_rolling_shutter_model_holds_the_labels_on_a_turning_walk_and_finds_the_
     assert est["rolling_shutter_ms"] == pytest.approx(30.0, abs=7.0)  # measured 26.8
     assert est["gain_over_global_shutter_pct"] > 10
     assert est["reproj_px_by_candidate_ms"]["30"] < est["reproj_px_by_candidate_ms"]["0"]
+
+
+def test_frames_between_keyframes_move_their_rows_by_the_central_difference(rolling_walk):
+    """The self-calibration sees the frames between keyframes at their rows' times too: their
+    motion is the central difference of their neighbours' poses, not the backward one, which
+    lags half a frame (at 10 Hz in a turn, degrees per second: 30 ms of readout at a pixel)."""
+    from stereourban.odometry.rolling_shutter import log_twist
+    from stereourban.odometry.stereo_vo import StereoVO, VOSettings
+
+    frames, K, times, gt = rolling_walk
+    vo = StereoVO(K, 0.063, VOSettings(rolling_shutter_ms=30.0), row_time=lambda uv: (uv[:, 1] + 0.5) / 300 - 0.5)
+    assert all(vo.process(left, right, t).ok for t, left, right in frames)
+    assert len(vo.extra) > 20
+    dt, inv = times[1] - times[0], np.linalg.inv
+    err, lag = [], []
+    for k in vo.extra[:-1]:
+        i = k.frame
+        central = log_twist(inv(gt[i + 1]) @ gt[i - 1], 2 * dt)[:3]
+        err.append(np.linalg.norm(k.twist[:3] - central))
+        lag.append(np.linalg.norm(log_twist(inv(gt[i]) @ gt[i - 1], dt)[:3] - central))
+    # measured: 0.34 deg/s against the backward difference's 2.8 (8.8 at worst)
+    assert np.mean(err) < 0.3 * np.mean(lag), (np.degrees(np.mean(err)), np.degrees(np.mean(lag)))
 
 
 def test_exposure_steps_are_tracked_through_and_a_blurred_frame_is_skipped_with_the_reason(rolling_walk, tmp_path):

@@ -41,6 +41,7 @@ from ..dataset.schema import BY_NAME
 from ..dataset.shards import SPLITS, read_dataset, shard_files
 from ..geometry.poses import TUM_COLUMNS, read_tum_rows
 from ..ledger import DONE, Ledger
+from ..odometry.quality import read_quality
 from .release import LABEL_COLUMNS, RELEASE, RELEASE_VERSION, TABLES, source_fingerprints
 from ..workspace import Workspace, atomic_dir, file_sha256, read_json
 from .camera_formats import ExportError
@@ -173,7 +174,7 @@ def export_annotations(ws: Workspace, out: Path, progress: bool = False) -> dict
                 tables["poses"].append({"clip_id": c, "file": tum.name, **dict(zip(TUM_COLUMNS, map(float, r)))})
         qp = ws.quality_path(c)
         if qp.is_file():
-            q = pd.read_csv(qp)
+            q = pd.DataFrame(read_quality(qp))
             q.insert(0, "clip_id", c)
             quality.append(q)
     tables["quality"] = _quality_records(quality)

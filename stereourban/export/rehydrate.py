@@ -24,8 +24,6 @@
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import shutil
 from dataclasses import replace
@@ -38,6 +36,7 @@ import pyarrow.parquet as pq
 from ..runner.executor import run_stage
 from ..geometry.poses import TUM_COLUMNS, tum_text
 from ..ledger import DONE, Ledger
+from ..odometry.quality import quality_text
 from ..manifest import Source, write_manifest
 from .release import LABEL_COLUMNS, RELEASE, ReleaseError, check_names, hamming, load_release, source_fingerprints
 from ..stages import download, probe, rectify, shard
@@ -136,12 +135,8 @@ def restore_odometry(task: Task, ctx: StageContext) -> Outcome:
         p = ws.odometry_dir() / name
         atomic_write_text(p, tum_text(rows))
         paths.append(p)
-    buf = io.StringIO()
-    if rec["quality"]:
-        w = csv.DictWriter(buf, fieldnames=list(rec["quality"][0]), lineterminator="\n")
-        w.writeheader()
-        w.writerows(rec["quality"])
-    atomic_write_text(ws.quality_path(task.item), buf.getvalue())
+    rows = rec["quality"]
+    atomic_write_text(ws.quality_path(task.item), quality_text(rows, list(rows[0])) if rows else "")
     outputs = [*paths, ws.quality_path(task.item)]
     if rec.get("rig"):  # the released rig: the shard stage's depth maps use its disparity offset
         atomic_write_json(ws.rig_path(task.item), rec["rig"])

@@ -29,12 +29,10 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import bmat as sparse_bmat
-from scipy.sparse import bsr_matrix, csr_matrix
-from scipy.sparse.linalg import splu
 from scipy.spatial.transform import Rotation
 
-from .ba import BLAS, Problem, huber, inv3, robust_cost, rotation_jacobian
+from .ba import BLAS, huber, robust_cost
+from .rig_system import System, centre_scale, centres, scale_gradient, solve
 
 
 @dataclass
@@ -78,129 +76,6 @@ def rotation_fields(rotvec: np.ndarray, cov: np.ndarray) -> dict:
     return {"pitch_deg": round(float(deg[0]), 6), "yaw_deg": round(float(deg[1]), 6), "roll_deg": round(float(deg[2]), 6),
             "pitch_sigma_deg": round(float(sd[0]), 6), "yaw_sigma_deg": round(float(sd[1]), 6),
             "roll_sigma_deg": round(float(sd[2]), 6)}
-
-
-def _centres(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Camera centres -R^T t of world-to-camera rotations (F, 3, 3) and translations (F, 3)."""
-    return -np.einsum("fji,fj->fi", R, t)
-
-
-class _System:
-    """The segment's observations and the sparse bookkeeping of its normal equations."""
-
-    def __init__(self, K, baseline, obs_frame, obs_point, uv_l, uv_r, has_r, F, P, motion):
-        self.prob = Problem(K, baseline, obs_frame, obs_point, uv_l, uv_r, has_r, F, P, motion, pairs=False)
-        pr = self.prob
-        self.F, self.P, self.n = F, P, len(pr.f)
-        # (point, keyframe) pairs: one per left observation; a right one shares its left one's
-        key = pr.p * F + pr.f
-        uniq, self.pair_of = np.unique(key, return_inverse=True)
-        self.Q = len(uniq)
-        self.pair_p, self.pair_f = uniq // F, uniq % F
-        self.sum_by_pair = csr_matrix((np.ones(self.n), (self.pair_of, np.arange(self.n))), shape=(self.Q, self.n))
-        self.pairs_by_point = csr_matrix((np.ones(self.Q), (self.pair_p, np.arange(self.Q))), shape=(P, self.Q))
-        self.right = np.arange(pr.n_left, self.n)
-        # the sparse layout of the (6F x 3P) camera-point matrix: block q at (6 f, 3 p)
-        i6, j3 = np.meshgrid(np.arange(6), np.arange(3), indexing="ij")
-        self.cp_rows = (6 * self.pair_f[:, None, None] + i6).ravel()
-        self.cp_cols = (3 * self.pair_p[:, None, None] + j3).ravel()
-
-    def normal(self, R, t, X, rot, w):
-        """Damping-free blocks of the normal equations at (R, t, X, rot) with weights ``w``."""
-        pr, F, P = self.prob, self.F, self.P
-        pr.right_rot = rot
-        res, Jc, Jp, Jproj, Y = pr.linearise(R, t, X, projected=True)
-        r = self.right
-        Jg = np.zeros((self.n, 2, 3))
-        Jg[r] = rotation_jacobian(Y[r], Jproj[r])  # d pixel / d w: the rotation applied last, exp(dw) R
-        Jw = Jc * w[:, None, None]
-        Hcc, gc = np.empty((F, 6, 6)), np.empty((F, 6))
-        for k, rows in enumerate(pr.rows):
-            A = Jw[rows].reshape(-1, 6)
-            Hcc[k], gc[k] = A.T @ Jc[rows].reshape(-1, 6), A.T @ res[rows].ravel()
-        Jpw = Jp * w[:, None, None]
-        Hpp = np.asarray(pr.sum_by_point @ np.einsum("nki,nkj->nij", Jpw, Jp).reshape(self.n, 9)).reshape(P, 3, 3)
-        gp = np.asarray(pr.sum_by_point @ np.einsum("nki,nk->ni", Jpw, res))
-        Hcp = np.asarray(self.sum_by_pair @ np.einsum("nki,nkj->nij", Jw, Jp).reshape(self.n, 18)).reshape(self.Q, 6, 3)
-        Jgw = Jg[r] * w[r, None, None]
-        Hgg = np.einsum("nki,nkj->ij", Jgw, Jg[r])
-        gg = np.einsum("nki,nk->i", Jgw, res[r])
-        Hcg = np.zeros((F, 6, 3))
-        np.add.at(Hcg, pr.f[r], np.einsum("nki,nkj->nij", Jw[r], Jg[r]))
-        Hpg = np.zeros((P, 3, 3))
-        np.add.at(Hpg, pr.p[r], np.einsum("nki,nkj->nij", Jpw[r], Jg[r]))
-        return res, dict(Hcc=Hcc, gc=gc, Hpp=Hpp, gp=gp, Hcp=Hcp, Hgg=Hgg, gg=gg, Hcg=Hcg, Hpg=Hpg)
-
-    def reduced(self, N: dict, lam: float, prior_info: np.ndarray, prior_grad: np.ndarray):
-        """The camera + rig system with the points eliminated: (A sparse (6F + 3)^2, b, the points'
-        inverse blocks for the back-substitution)."""
-        F, P = self.F, self.P
-        Hcc, Hpp, Hgg = N["Hcc"].copy(), N["Hpp"].copy(), N["Hgg"] + prior_info
-        for H, m in ((Hcc, 6), (Hpp, 3)):
-            i = np.arange(m)
-            H[:, i, i] = H[:, i, i] * (1 + lam) + 1e-9
-        Hgg = Hgg + np.diag(np.diag(Hgg)) * lam + 1e-12 * np.eye(3)
-        gg = N["gg"] + prior_grad
-        Hpp_inv = inv3(Hpp)
-        Hcp, Hpg, gp = N["Hcp"], N["Hpg"], N["gp"]
-        Yq = Hcp @ Hpp_inv[self.pair_p]  # (Q, 6, 3): Hcp Hpp^-1
-        Ysp = csr_matrix((Yq.ravel(), (self.cp_rows, self.cp_cols)), shape=(6 * F, 3 * P))
-        Hsp = csr_matrix((Hcp.ravel(), (self.cp_rows, self.cp_cols)), shape=(6 * F, 3 * P))
-        # sparse: frames couple only through the points they share (a band along the walk) and
-        # through the rig (the last 3 rows and columns), so a factorisation grows with the frames,
-        # not with their cube (a 60 s clip at 10 Hz has 600 frames)
-        Scg = N["Hcg"].copy()
-        np.add.at(Scg, self.pair_f, -(Yq @ Hpg[self.pair_p]))
-        PinvG = Hpp_inv @ Hpg  # (P, 3, 3)
-        Agg = Hgg - np.einsum("pki,pkj->ij", Hpg, PinvG)
-        Acc = (bsr_matrix((Hcc, np.arange(F), np.arange(F + 1)), shape=(6 * F, 6 * F)) - Ysp @ Hsp.T).tocsr()
-        Acg = csr_matrix(Scg.reshape(6 * F, 3))
-        A = sparse_bmat([[Acc, Acg], [Acg.T, csr_matrix(Agg)]], format="csc")
-        bc = N["gc"].copy()
-        np.add.at(bc, self.pair_f, -(Yq @ gp[self.pair_p][:, :, None])[:, :, 0])
-        bg = gg - np.einsum("pki,pk->i", PinvG, gp)
-        b = -np.concatenate([bc.ravel(), bg])
-        return A, b, Hpp_inv
-
-    def back_substitute(self, N, Hpp_inv, dc, dg):
-        """The points' steps from the cameras' and the rig's."""
-        t = -N["gp"] - np.einsum("pij,j->pi", N["Hpg"], dg)
-        contrib = np.einsum("qji,qj->qi", N["Hcp"], dc[self.pair_f])  # Hcp^T dc per pair
-        t -= np.asarray(self.pairs_by_point @ contrib)
-        return (Hpp_inv @ t[:, :, None])[:, :, 0]
-
-
-def _solve(A, keep: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """A[keep, keep]^-1 b for the sparse reduced system (the gauge's rows and columns left out)."""
-    idx = np.flatnonzero(keep)
-    return splu(A[idx][:, idx].tocsc()).solve(b)
-
-
-def _scale_gradient(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """d(least-squares scale of the keyframe centres) / d(pose updates): (6F,). A centre is
-    c = -R^T t; with R = exp(dtheta) R, t + dt: dc = -R^T [t]x dtheta - R^T dt."""
-    c = _centres(R, t)
-    a = c - c.mean(0)
-    D = float((a * a).sum())
-    if D <= 1e-12:
-        return np.zeros(6 * len(R))
-    a = a / D
-    g = np.zeros((len(R), 6))
-    tx = np.zeros((len(R), 3, 3))
-    tx[:, 0, 1], tx[:, 0, 2], tx[:, 1, 0] = -t[:, 2], t[:, 1], t[:, 2]
-    tx[:, 1, 2], tx[:, 2, 0], tx[:, 2, 1] = -t[:, 0], -t[:, 1], t[:, 0]
-    RT = R.transpose(0, 2, 1)
-    g[:, :3] = np.einsum("fi,fij->fj", a, -RT @ tx)
-    g[:, 3:] = np.einsum("fi,fij->fj", a, -RT)
-    return g.ravel()
-
-
-def _centre_scale(T_new: np.ndarray, T_old: np.ndarray) -> float:
-    """Least-squares scale of the new keyframe centres against the old ones (both start at the gauge)."""
-    c_new, c_old = _centres(T_new[:, :3, :3], T_new[:, :3, 3]), _centres(T_old[:, :3, :3], T_old[:, :3, 3])
-    a, b = c_new - c_new.mean(0), c_old - c_old.mean(0)
-    D = float((b * b).sum())
-    return float((a * b).sum() / D) if D > 1e-12 else 1.0
 
 
 def self_calibrate(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points: np.ndarray, obs_frame: np.ndarray,
@@ -293,7 +168,7 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     w0 = np.zeros(3) if prior_mean is None else np.asarray(prior_mean, float)
     if F < 3:
         return _kept(f"{F} keyframes: too short to tell", poses_cw, points, prior_rad, prior_mean, F)
-    path = float(np.linalg.norm(np.diff(_centres(poses_cw[:, :3, :3], poses_cw[:, :3, 3]), axis=0), axis=1).sum())
+    path = float(np.linalg.norm(np.diff(centres(poses_cw[:, :3, :3], poses_cw[:, :3, 3]), axis=0), axis=1).sum())
     if path < min_path_m:  # standing, or turning on the spot: no parallax sets the depths apart from the offset
         return _kept(f"the camera moved {path:.1f} m (< {min_path_m:g} m): no parallax to tell the yaw from",
                      poses_cw, points, prior_rad, prior_mean, F)
@@ -314,7 +189,7 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
         return _kept(f"frame {weak} of {F} has {per_kf[weak]} observations in the fit (< {min_keyframe_obs}): "
                      "nothing holds the segment together there", poses_cw, points, prior_rad, prior_mean, F, P)
     mo = None if motion is None else (motion[0][take], motion[1][take])
-    sysm = _System(K, baseline, obs_frame[take], new_id[obs_point[take]], uv_left[take], uv_right[take],
+    sysm = System(K, baseline, obs_frame[take], new_id[obs_point[take]], uv_left[take], uv_right[take],
                    has_right[take], F, P, mo)
     prob = sysm.prob
     R, t, X = poses_cw[:, :3, :3].copy(), poses_cw[:, :3, 3].copy(), points[cand].copy()
@@ -338,7 +213,7 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
             dw = Rotation.from_matrix(rot).as_rotvec() - w0
             A, b, Hpp_inv = sysm.reduced(N, lam, info, info @ dw)
             x = np.zeros(6 * F + 3)
-            x[keep] = _solve(A, keep, b[keep])
+            x[keep] = solve(A, keep, b[keep])
             dc, dg = x[:6 * F].reshape(F, 6), x[6 * F:]
             dp = sysm.back_substitute(N, Hpp_inv, dc, dg)
             R2 = Rotation.from_rotvec(dc[:, :3]).as_matrix() @ R
@@ -363,12 +238,12 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     w = huber(err, huber_px) * active
     res, N = sysm.normal(R, t, X, rot, w)
     A, _, _ = sysm.reduced(N, 0.0, info, np.zeros(3))
-    g = np.concatenate([_scale_gradient(R, t)[6:], np.zeros(3)])  # the rig's angles: no direct part
+    g = np.concatenate([scale_gradient(R, t)[6:], np.zeros(3)])  # the rig's angles: no direct part
     # only the rig's block of the inverse and g^T A^-1 g are needed: four solves, no inverse
     rhs = np.zeros((int(keep.sum()), 4))
     rhs[-3:, :3] = np.eye(3)
     rhs[:, 3] = g
-    sol = _solve(A, keep, rhs)
+    sol = solve(A, keep, rhs)
     dof = max(2 * int(active.sum()) - (6 * (F - 1) + 3 * P + 3), 1)
     s2 = float(np.sum(w * np.sum(res**2, axis=1))) / dof * sigma_inflation**2
     cov = s2 * sol[-3:, :3]
@@ -396,7 +271,7 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
         f = first[rest]
         Xc = (poses_cw[f, :3, :3] @ points[rest][:, :, None])[:, :, 0] + poses_cw[f, :3, 3]
         X_all[rest] = ((Xc - t[f])[:, None, :] @ R[f])[:, 0, :]
-    change = 100.0 * (_centre_scale(out, poses_cw) - 1.0)
+    change = 100.0 * (centre_scale(out, poses_cw) - 1.0)
     return RigFit("refined", f"{P} points over {F} frames", rotvec, cov, scale_sigma, change, out, X_all, F, P,
                   int(active.sum()), reproj)
 

@@ -273,10 +273,15 @@ class StereoVO:
         return T_cw, err
 
     def _step_twist(self) -> None:
-        """Once a frame after a keyframe is tracked, the keyframe's motion becomes the central
-        difference of its neighbours' poses (the backward one lags by half a frame)."""
+        """Once the frame after a keyframe (or after a frame observed for the self-calibration) is
+        tracked, that frame's motion becomes the central difference of its neighbours' poses (the
+        backward one lags by half a frame: in a turn at 10 Hz that is most of the rolling shutter's
+        error)."""
+        prev = len(self.kf_of_frame) - 1
         kf = self.keyframes[-1]
-        if self.readout <= 0 or len(self.history) < 3 or len(self.kf_of_frame) - 1 != kf.frame:
+        if kf.frame != prev and self.extra and self.extra[-1].frame == prev:
+            kf = self.extra[-1]
+        if self.readout <= 0 or len(self.history) < 3 or kf.frame != prev:
             return
         (t0, T0), _, (t2, T2) = self.history[-3:]
         kf.twist = log_twist(T2 @ _inv(T0), max(t2 - t0, 1e-6))

@@ -118,13 +118,9 @@ def trajectory_png(ws: Workspace, clip_id: str, figures: dict[str, Any]) -> byte
     ratio: dict[float, float] = {}
     q = ws.quality_path(clip_id)
     if q.is_file():
-        import csv
+        from ..odometry.quality import read_quality
 
-        for r in csv.DictReader(q.open()):
-            try:
-                ratio[round(float(r["timestamp_s"]), 4)] = float(r["inlier_ratio"])
-            except (ValueError, KeyError):
-                pass
+        ratio = {round(r["timestamp_s"], 4): r["inlier_ratio"] for r in read_quality(q) if "inlier_ratio" in r}
     fig, ax = plt.subplots(figsize=(5.5, 5))
     sc = None
     ends = figures.get("ends") or []

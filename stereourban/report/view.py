@@ -24,7 +24,6 @@ The VO keeps no landmark file, so the depth clouds of the labelled frames stand 
 
 from __future__ import annotations
 
-import csv
 import math
 import os
 from pathlib import Path
@@ -33,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from ..dataset.shards import read_part
+from ..odometry.quality import read_quality
 from ..workspace import Workspace, atomic_path
 from .figures import DEPTH_RANGE_M  # the depth images' colour range: the report overlay's
 
@@ -66,8 +66,7 @@ def _quality(ws: Workspace, clip_id: str) -> list[dict[str, Any]]:
     path = ws.quality_path(clip_id)
     if not path.is_file():
         raise ViewError(f"{clip_id}: no odometry quality file {path} (run the odometry stage first)")
-    with path.open(newline="") as f:
-        return [{**r, "timestamp_s": float(r["timestamp_s"]), "segment": int(r["segment"])} for r in csv.DictReader(f)]
+    return read_quality(path)
 
 
 def _segments(ws: Workspace, clip_id: str) -> dict[int, dict[float, np.ndarray]]:

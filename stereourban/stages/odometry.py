@@ -22,9 +22,7 @@ clip with ``estimate_rolling_shutter`` (the ledger's ``rolling_shutter`` figure)
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import json
 import time
 from dataclasses import dataclass, field
@@ -37,6 +35,7 @@ from ..config import setting
 from ..filters.decision import FilterDecision
 from ..geometry.poses import write_tum
 from ..odometry.colmap_sfm import ColmapSettings
+from ..odometry.quality import quality_text
 from ..odometry.rig import combine, rotation_fields
 from ..odometry.readout import estimate_readout
 from ..odometry.rolling_shutter import grid_row_time
@@ -244,12 +243,7 @@ def run(task: Task, ctx: StageContext) -> Outcome:
         write_tum(path, seg["t"], seg["poses"])
     for p in old - set(paths):
         p.unlink()  # stale segments of an earlier run
-    buf = io.StringIO()
-    cols = ["timestamp_s", "segment", "tracked", "inliers", "inlier_ratio", "reproj_px", "keyframe", "event"]
-    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
-    w.writeheader()
-    w.writerows(quality)
-    atomic_write_text(ws.quality_path(task.item), buf.getvalue())
+    atomic_write_text(ws.quality_path(task.item), quality_text(quality))
     rig = rig_record(kept, cfg) if method == "stereo-vo" else _unrefined(f"made by {method}")
     atomic_write_text(ws.rig_path(task.item), json.dumps(rig, indent=1) + "\n")
     lengths = [float(np.linalg.norm(np.diff(s["poses"][:, :3, 3], axis=0), axis=1).sum()) for s in kept]
