@@ -49,7 +49,7 @@ class RigFit:
     scale_change_pct: float  # the refined keyframe centres' scale against the VO's, minus 1 (%)
     poses_cw: np.ndarray
     points: np.ndarray
-    keyframes: int  # frames in the fit: keyframes and the frames between them it observed
+    frames: int  # frames in the fit: keyframes and the frames between them it observed
     points_used: int
     observations: int
     reproj_px: float
@@ -64,7 +64,7 @@ class RigFit:
         """The contract's rig.json fields (degrees, percent) and the figures behind them."""
         return {"status": self.status, "why": self.why, **rotation_fields(self.rotvec, self.cov),
                 "scale_sigma_pct": round(float(self.scale_sigma_pct), 4) if np.isfinite(self.scale_sigma_pct) else None,
-                "scale_change_pct": round(float(self.scale_change_pct), 4), "frames": self.keyframes,
+                "scale_change_pct": round(float(self.scale_change_pct), 4), "frames": self.frames,
                 "points": self.points_used, "observations": self.observations,
                 "reproj_px": round(float(self.reproj_px), 4)}  # no wall time: outputs are the same on every run
 

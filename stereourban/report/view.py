@@ -286,7 +286,7 @@ def write_recording(ws: Workspace, clip_id: str, out: str | Path | None = None,
             counts["predicted"] += pred is not None
         times = [q["timestamp_s"] for q in quality]
         for name in ("tracked", "inliers", "reproj_px"):
-            vals = np.array([float(q[name]) if q[name] not in ("", None) else math.nan for q in quality])
+            vals = np.array([q[name] for q in quality], float)  # typed by read_quality (NaN: nothing fitted)
             ok = np.isfinite(vals)
             if ok.any():
                 rec.send_columns(f"quality/{name}", indexes=[rr.TimeColumn("source", duration=np.asarray(times)[ok])],
