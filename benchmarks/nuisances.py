@@ -1,6 +1,7 @@
 """Labels under a real camera's nuisances (issue 20): the stereo VO's ATE, scale error and speed
 on the same walks seen clean and with each nuisance, the rolling-shutter model off
-(``odometry.rolling_shutter_ms = 0``) and on, so the table shows what the model does.
+(``odometry.rolling_shutter_ms = 0``) and on, so the table shows what the model does; and each
+run with the rig's self-calibration on top (issue 27: its scale, ATE and yaw error).
 
 Two test beds:
 
@@ -131,20 +132,29 @@ def track(vo, frames) -> tuple[list[float], int, str, float]:
     return ts, skipped, lost, time.perf_counter() - t0
 
 
-def run_vo(frames, K, baseline, rolling_shutter_ms: float, row_time, gt_tum: Path) -> dict:
+def run_vo(frames, K, baseline, rolling_shutter_ms: float, row_time, gt_tum: Path, true_yaw_deg: float = 0.0) -> dict:
     """The stage's VO settings on preloaded frames: accuracy against the ground truth and
-    VO-only frames/s."""
+    VO-only frames/s; then the rig's self-calibration on top (``selfcal``: the stage's settings;
+    ``true_yaw_deg``: the truth's yaw left after rectify's fit, 0 for the views' exact rig)."""
     from benchmarks.odometry import accuracy_of
     from stereourban.odometry.stereo_vo import StereoVO
-    from stereourban.stages.odometry import OdometryConfig
+    from stereourban.stages.odometry import OdometryConfig, rig_settings
 
-    vo = StereoVO(K, baseline, OdometryConfig(rolling_shutter_ms=rolling_shutter_ms), row_time=row_time)
+    cfg = OdometryConfig(rolling_shutter_ms=rolling_shutter_ms)
+    vo = StereoVO(K, baseline, cfg, row_time=row_time)
     ts, skipped, lost, wall = track(vo, frames)
     acc = accuracy_of(ts, vo.poses_wc(), gt_tum)
-    return {"model_ms": rolling_shutter_ms, "frames": len(ts), "of": len(frames), "skipped_blurred": skipped,
-            "lost": lost, "vo_fps": round(len(ts) / wall, 1),
-            "ate_pct_of_length": round(acc["ate_se3_pct_of_length"], 3),
-            "scale_error_pct": round(acc["scale_error_pct"], 3), "path_length_m": round(acc["path_length_m"], 2)}
+    row = {"model_ms": rolling_shutter_ms, "frames": len(ts), "of": len(frames), "skipped_blurred": skipped,
+           "lost": lost, "vo_fps": round(len(ts) / wall, 1),
+           "ate_pct_of_length": round(acc["ate_se3_pct_of_length"], 3),
+           "scale_error_pct": round(acc["scale_error_pct"], 3), "path_length_m": round(acc["path_length_m"], 2)}
+    fit = vo.self_calibrate(**rig_settings(cfg))
+    rec, cal = fit.record(), accuracy_of(ts, vo.poses_wc(), gt_tum)
+    row["selfcal"] = {"status": rec["status"], "ate_pct_of_length": round(cal["ate_se3_pct_of_length"], 3),
+                      "scale_error_pct": round(cal["scale_error_pct"], 3),
+                      "yaw_error_deg": round(rec["yaw_deg"] - true_yaw_deg, 6), "scale_sigma_pct": rec["scale_sigma_pct"],
+                      "fit_s": round(fit.seconds, 2)}
+    return row
 
 
 def bench_views() -> list[dict]:
@@ -182,6 +192,7 @@ def bench_pipeline() -> list[dict]:
     """Render and rectify (the stage's own function) what is missing, then the VO on each clip
     with the clip's row-time grid."""
     from benchmarks.rectify import rectified_bed
+    from benchmarks.selfcal import true_residual_deg
     from stereourban.clips import RectifiedClip
     from stereourban.stages.odometry import camera_of
     from stereourban.stages.rectify import RectifyConfig
@@ -197,9 +208,11 @@ def bench_pipeline() -> list[dict]:
             cal = clip.calib
             K, row_time = camera_of(cal)
             frames = [(t, left, right) for _, t, left, right in clip.pairs(gray=True)]
+            truth = float(true_residual_deg(clip.root, PIPELINE / f"{name}.gt")[1])
             for m in [0.0] + ([cfg.rolling_shutter_ms] if cfg.rolling_shutter_ms else []):
                 rows.append({"bed": "pipeline", "walk": walk, "condition": cond,
-                             **run_vo(frames, K, cal["baseline_m"], m, row_time, PIPELINE / f"{name}.gt" / "left.tum")})
+                             **run_vo(frames, K, cal["baseline_m"], m, row_time, PIPELINE / f"{name}.gt" / "left.tum",
+                                      truth)})
     return rows
 
 
@@ -220,8 +233,22 @@ def summarise(rows: list[dict]) -> dict:
                     "max_scale_error_pct": round(float(max(r["scale_error_pct"] for r in sel)), 3),
                     "mean_vo_fps": round(float(np.mean([r["vo_fps"] for r in sel])), 1),
                     "skipped_blurred": int(sum(r["skipped_blurred"] for r in sel)),
-                    "lost": sum(1 for r in sel if r["lost"])}
+                    "lost": sum(1 for r in sel if r["lost"]),
+                    "selfcal": _selfcal_summary([r["selfcal"] for r in sel if "selfcal" in r])}
     return out
+
+
+def _selfcal_summary(fits: list[dict]) -> dict | None:
+    """The self-calibrated scale, ATE and yaw error of a condition's walks (issue 27's figures)."""
+    if not fits:
+        return None
+    stated = [f for f in fits if f["scale_sigma_pct"] is not None]
+    return {"refined": sum(f["status"] == "refined" for f in fits),
+            "mean_scale_error_pct": round(float(np.mean([f["scale_error_pct"] for f in fits])), 3),
+            "max_scale_error_pct": round(float(max(f["scale_error_pct"] for f in fits)), 3),
+            "max_ate_pct": round(float(max(f["ate_pct_of_length"] for f in fits)), 3),
+            "mean_yaw_error_deg": round(float(np.mean([f["yaw_error_deg"] for f in fits])), 5),
+            "two_sigma_covers": (f"{sum(f['scale_error_pct'] <= 2 * f['scale_sigma_pct'] for f in stated)} of {len(stated)}")}
 
 
 def bench(pipeline: bool = True) -> dict:
@@ -231,6 +258,14 @@ def bench(pipeline: bool = True) -> dict:
 
 
 def lines(report: dict) -> list[str]:
-    return [f"nuisance {k}: ATE {v['mean_ate_pct']} % (worst {v['max_ate_pct']}), scale error {v['mean_scale_error_pct']} % "
-            f"(worst {v['max_scale_error_pct']}), {v['mean_vo_fps']} VO frames/s over {v['walks']} walks"
-            for k, v in report.get("summary", {}).items()]
+    out = []
+    for k, v in report.get("summary", {}).items():
+        line = (f"nuisance {k}: ATE {v['mean_ate_pct']} % (worst {v['max_ate_pct']}), scale error {v['mean_scale_error_pct']} % "
+                f"(worst {v['max_scale_error_pct']}), {v['mean_vo_fps']} VO frames/s over {v['walks']} walks")
+        c = v.get("selfcal")
+        if c:
+            line += (f"; self-calibrated: scale error {c['mean_scale_error_pct']} % (worst {c['max_scale_error_pct']}), "
+                     f"ATE worst {c['max_ate_pct']} %, yaw error {c['mean_yaw_error_deg']} deg, refined {c['refined']}, "
+                     f"2-sigma covers {c['two_sigma_covers']}")
+        out.append(line)
+    return out

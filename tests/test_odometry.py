@@ -380,6 +380,47 @@ def test_frames_between_keyframes_move_their_rows_by_the_central_difference(roll
     assert np.mean(err) < 0.3 * np.mean(lag), (np.degrees(np.mean(err)), np.degrees(np.mean(lag)))
 
 
+def test_exact_rolling_shutter_observations_give_back_the_lens_yaw_and_the_scale(rolling_walk):
+    """The self-calibration's model is the VO's: its own keyframes, observed frames, points and
+    rows' motions, each observation made exactly at its row's time with the right lens turned by
+    0.003 degrees of yaw, give back that yaw and the VO's scale. The rotation's prior counts
+    against the pixels' noise, not against unit pixels: that way it pulled the yaw a fifth of the
+    way back to rectify's fit on the sample walks, and to 0.0012 degrees on this one."""
+    from scipy.spatial.transform import Rotation
+
+    from stereourban.odometry.ba import motion_at
+    from stereourban.odometry.stereo_vo import StereoVO, VOSettings
+    from stereourban.stages.odometry import OdometryConfig, rig_settings
+
+    frames, K, times, gt = rolling_walk
+    row_time = lambda uv: (uv[:, 1] + 0.5) / 300 - 0.5
+    vo = StereoVO(K, 0.063, VOSettings(rolling_shutter_ms=30.0), row_time=row_time)
+    assert all(vo.process(left, right, t).ok for t, left, right in frames)
+    turn = Rotation.from_rotvec([0.0, np.radians(0.003), 0.0]).as_matrix()
+
+    def project(Xc):
+        return Xc[:, :2] / Xc[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+
+    for k in vo.keyframes + vo.extra:
+        T = k.T_cw if not k.extra else vo.rel[k.frame] @ vo.keyframes[vo.kf_of_frame[k.frame]].T_cw
+        X0 = vo.points[k.ids] @ T[:3, :3].T + T[:3, 3]
+        uv = project(X0)
+        for _ in range(5):  # the row a point is seen in sets its time, which moves it
+            Rd, td = motion_at(k.twist, 0.030 * row_time(uv))
+            Xc = (Rd @ X0[:, :, None])[:, :, 0] + td
+            uv = project(Xc)
+        k.uv_l, k.tau = uv, 0.030 * row_time(uv)
+        k.uv_r = np.where(k.has_r[:, None], project((Xc - [0.063, 0.0, 0.0]) @ turn.T), 0.0)
+    fit = vo.self_calibrate(**rig_settings(OdometryConfig()))
+    assert fit.status == "refined", fit.why
+    assert fit.record()["yaw_deg"] == pytest.approx(0.003, abs=2e-5)
+    assert abs(fit.scale_change_pct) < 0.005
+    # exact observations carry no noise: what the clip states is the model's share alone, how far
+    # half the readout moves the scale (the rolling shutter's own error is not in the covariance;
+    # measured 0.68 %)
+    assert abs(fit.readout_scale_pct) > 0.2 and fit.scale_sigma_pct == pytest.approx(abs(fit.readout_scale_pct), rel=1e-3)
+
+
 def test_exposure_steps_are_tracked_through_and_a_blurred_frame_is_skipped_with_the_reason(rolling_walk, tmp_path):
     """Auto exposure stepping by 25 % (and back) does not break tracking or the labels; a frame
     blurred past tracking is skipped (its reason reported), and the segment goes on."""

@@ -12,8 +12,9 @@ this (a window spans 2 m of walking); the segment's BA does.
 The problem: the keyframes' world-to-camera poses (the first held: the gauge), the points seen
 from two keyframes or more, and the rotation w = (x, y, z) of the right lens (a right observation
 is of exp(w) (X_cam - B e_x)), with a Gaussian prior of ``prior_deg`` on each angle around the
-rectify fit. Levenberg-Marquardt on the Schur complement, as the windowed BA, but sparse in the
-(point, keyframe) blocks since a segment has hundreds of keyframes.
+rectify fit, weighed against the pixels' noise (their residuals' variance). Levenberg-Marquardt
+on the Schur complement, as the windowed BA, but sparse in the (point, keyframe) blocks since a
+segment has hundreds of keyframes.
 
 What it states: w's covariance (the inverse of the reduced normal matrix, scaled by the residuals'
 variance and ``sigma_inflation``) and the scale's standard deviation it implies: the variance of
@@ -55,16 +56,31 @@ class RigFit:
     reproj_px: float
     seconds: float = 0.0
     frames_used: np.ndarray | None = None  # (F,) bool: the frames in the fit (an optional one may be left out)
+    readout_scale_pct: float = 0.0  # the scale's change with half the readout in the model (add_readout_error)
 
     @property
     def sigma_deg(self) -> np.ndarray:
         return np.degrees(np.sqrt(np.maximum(np.diag(self.cov), 0.0)))
 
+    def add_readout_error(self, half: "RigFit") -> None:
+        """Fold the rolling-shutter model's own error into the stated uncertainty: how far the scale
+        and the yaw move when the model is given half the readout (``half``: the same fit so).
+        The covariance holds the pixels' noise only, and with the model the fit overshoots (on the
+        benchmark's beds it matches the truth at about 0.6 of the true readout)."""
+        self.seconds += half.seconds
+        if self.status != "refined" or half.status != "refined":
+            return
+        self.readout_scale_pct = float(half.scale_change_pct - self.scale_change_pct)
+        self.scale_sigma_pct = float(np.hypot(self.scale_sigma_pct, self.readout_scale_pct))
+        self.cov = self.cov.copy()
+        self.cov[1, 1] += float(half.rotvec[1] - self.rotvec[1]) ** 2
+
     def record(self) -> dict:
         """The contract's rig.json fields (degrees, percent) and the figures behind them."""
         return {"status": self.status, "why": self.why, **rotation_fields(self.rotvec, self.cov),
                 "scale_sigma_pct": round(float(self.scale_sigma_pct), 4) if np.isfinite(self.scale_sigma_pct) else None,
-                "scale_change_pct": round(float(self.scale_change_pct), 4), "frames": self.frames,
+                "scale_change_pct": round(float(self.scale_change_pct), 4),
+                "readout_scale_pct": round(float(self.readout_scale_pct), 4), "frames": self.frames,
                 "points": self.points_used, "observations": self.observations,
                 "reproj_px": round(float(self.reproj_px), 4)}  # no wall time: outputs are the same on every run
 
@@ -194,7 +210,16 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     prob = sysm.prob
     R, t, X = poses_cw[:, :3, :3].copy(), poses_cw[:, :3, 3].copy(), points[cand].copy()
     rot = Rotation.from_rotvec(w0).as_matrix()
-    info = np.eye(3) / prior_rad**2
+    unknowns = 6 * (F - 1) + 3 * P + 3
+
+    def prior_info(err, active):
+        # the residuals are pixels, the prior angles: its information is the pixel noise's variance
+        # over the prior's (unit-pixel weights made a 0.01 degree prior act like 0.003 at 0.3 px of
+        # noise and pulled the yaw a fifth of the way back to rectify's fit on exact observations)
+        return np.eye(3) * _pixel_variance(err, active, huber_px, unknowns) / prior_rad**2
+
+    prob.right_rot = rot
+    info = prior_info(np.linalg.norm(prob.residuals(R, t, X), axis=1), np.ones(sysm.n, bool))
 
     def cost_of(R, t, X, rot, active):
         prob.right_rot = rot
@@ -204,9 +229,12 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
 
     keep = np.r_[np.zeros(6, bool), np.ones(6 * F - 3, bool)]  # frame 0 is the gauge
     active = np.ones(sysm.n, bool)
-    for _ in range(rounds):
+    for r in range(rounds):
         lam = 1e-4
         cost, err = cost_of(R, t, X, rot, active)
+        if r:  # the noise of the observations left in
+            info = prior_info(err, active)
+            cost, err = cost_of(R, t, X, rot, active)
         for _ in range(iterations):
             w = huber(err, huber_px) * active
             res, N = sysm.normal(R, t, X, rot, w)
@@ -237,6 +265,7 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     # the weighted residuals' variance per degree of freedom
     w = huber(err, huber_px) * active
     res, N = sysm.normal(R, t, X, rot, w)
+    info = prior_info(err, active)
     A, _, _ = sysm.reduced(N, 0.0, info, np.zeros(3))
     g = np.concatenate([scale_gradient(R, t)[6:], np.zeros(3)])  # the rig's angles: no direct part
     # only the rig's block of the inverse and g^T A^-1 g are needed: four solves, no inverse
@@ -244,8 +273,7 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     rhs[-3:, :3] = np.eye(3)
     rhs[:, 3] = g
     sol = solve(A, keep, rhs)
-    dof = max(2 * int(active.sum()) - (6 * (F - 1) + 3 * P + 3), 1)
-    s2 = float(np.sum(w * np.sum(res**2, axis=1))) / dof * sigma_inflation**2
+    s2 = _pixel_variance(err, active, huber_px, unknowns) * sigma_inflation**2
     cov = s2 * sol[-3:, :3]
     cov = 0.5 * (cov + cov.T)
     scale_sigma = 100.0 * float(np.sqrt(max(s2 * float(g @ sol[:, 3]), 0.0)))
@@ -274,6 +302,13 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     change = 100.0 * (centre_scale(out, poses_cw) - 1.0)
     return RigFit("refined", f"{P} points over {F} frames", rotvec, cov, scale_sigma, change, out, X_all, F, P,
                   int(active.sum()), reproj)
+
+
+def _pixel_variance(err: np.ndarray, active: np.ndarray, huber_px: float, unknowns: int) -> float:
+    """The observations' noise variance per pixel coordinate (px^2): their Huber-weighted squared
+    errors per degree of freedom."""
+    w = huber(err, huber_px) * active
+    return float(np.sum(w * err**2)) / max(2 * int(active.sum()) - unknowns, 1)
 
 
 def combine(fits: list[RigFit]) -> tuple[np.ndarray, np.ndarray]:

@@ -218,16 +218,17 @@ class StereoVO:
         self.extra.append(_Keyframe(frame, T_cw.copy(), self.track_ids.copy(), uv_l, np.where(ok_r[:, None], uv_r, 0.0),
                                     ok_r.copy(), self.twist.copy(), self._tau(uv_l), extra=True))
 
-    def _observations(self, kfs: list[_Keyframe]):
+    def _observations(self, kfs: list[_Keyframe], readout_share: float = 1.0):
         """The keyframes' observations as the adjustments take them: the points' ids, and per
-        observation its keyframe, point (index into the ids), pixels and rolling-shutter motion."""
+        observation its keyframe, point (index into the ids), pixels and rolling-shutter motion
+        (over ``readout_share`` of the readout)."""
         ids = np.unique(np.concatenate([k.ids for k in kfs]))
         of = np.concatenate([np.full(len(k.ids), f) for f, k in enumerate(kfs)])
         op = np.concatenate([np.searchsorted(ids, k.ids) for k in kfs])
         motion = None
         if self.readout > 0:
             motion = motion_at(np.concatenate([np.broadcast_to(k.twist, (len(k.ids), 6)) for k in kfs]),
-                               np.concatenate([k.tau for k in kfs]))
+                               readout_share * np.concatenate([k.tau for k in kfs]))
         return (ids, of, op, np.concatenate([k.uv_l for k in kfs]), np.concatenate([k.uv_r for k in kfs]),
                 np.concatenate([k.has_r for k in kfs]), motion)
 
@@ -375,13 +376,19 @@ class StereoVO:
         between them it observes (``rig_observe_s``; odometry/rig.py). When refined, the keyframes
         and points take the refined values, so do the observed frames (relative to their
         keyframes), and the other frames keep their place relative to theirs, their motion scaled
-        as the centres were."""
+        as the centres were. With a rolling-shutter model, a refined fit is run again with half
+        the readout, and the scale's change joins its stated uncertainty (``add_readout_error``)."""
         frames = sorted(self.keyframes + self.extra, key=lambda k: k.frame)
         poses = np.stack([k.T_cw if not k.extra else self.rel[k.frame] @ self.keyframes[self.kf_of_frame[k.frame]].T_cw
                           for k in frames])
         ids, of, op, ul, ur, hr, motion = self._observations(frames)
+        optional = np.array([k.extra for k in frames])
         fit = self_calibrate(self.K, self.B, poses, self.points[ids], of, op, ul, ur, hr, motion=motion,
-                             optional=np.array([k.extra for k in frames]), **settings)
+                             optional=optional, **settings)
+        if fit.status == "refined" and motion is not None:  # what the readout's model leaves unsure
+            fit.add_readout_error(self_calibrate(self.K, self.B, poses, self.points[ids], of, op, ul, ur, hr,
+                                                 motion=self._observations(frames, 0.5)[-1], optional=optional,
+                                                 **settings))
         if fit.status == "refined":
             for k, T in zip(frames, fit.poses_cw):
                 if not k.extra:
