@@ -219,7 +219,7 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
         return np.eye(3) * _pixel_variance(err, active, huber_px, unknowns) / prior_rad**2
 
     prob.right_rot = rot
-    info = prior_info(np.linalg.norm(prob.residuals(R, t, X), axis=1), np.ones(sysm.n, bool))
+    err = np.linalg.norm(prob.residuals(R, t, X), axis=1)
 
     def cost_of(R, t, X, rot, active):
         prob.right_rot = rot
@@ -229,12 +229,10 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
 
     keep = np.r_[np.zeros(6, bool), np.ones(6 * F - 3, bool)]  # frame 0 is the gauge
     active = np.ones(sysm.n, bool)
-    for r in range(rounds):
+    for _ in range(rounds):
+        info = prior_info(err, active)  # the noise of the observations left in
         lam = 1e-4
         cost, err = cost_of(R, t, X, rot, active)
-        if r:  # the noise of the observations left in
-            info = prior_info(err, active)
-            cost, err = cost_of(R, t, X, rot, active)
         for _ in range(iterations):
             w = huber(err, huber_px) * active
             res, N = sysm.normal(R, t, X, rot, w)
@@ -264,16 +262,16 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     # the covariance at the solution: the reduced system's inverse (the gauge left out), scaled by
     # the weighted residuals' variance per degree of freedom
     w = huber(err, huber_px) * active
-    res, N = sysm.normal(R, t, X, rot, w)
-    info = prior_info(err, active)
-    A, _, _ = sysm.reduced(N, 0.0, info, np.zeros(3))
+    _, N = sysm.normal(R, t, X, rot, w)
+    var = _pixel_variance(err, active, huber_px, unknowns)
+    A, _, _ = sysm.reduced(N, 0.0, np.eye(3) * var / prior_rad**2, np.zeros(3))
     g = np.concatenate([scale_gradient(R, t)[6:], np.zeros(3)])  # the rig's angles: no direct part
     # only the rig's block of the inverse and g^T A^-1 g are needed: four solves, no inverse
     rhs = np.zeros((int(keep.sum()), 4))
     rhs[-3:, :3] = np.eye(3)
     rhs[:, 3] = g
     sol = solve(A, keep, rhs)
-    s2 = _pixel_variance(err, active, huber_px, unknowns) * sigma_inflation**2
+    s2 = var * sigma_inflation**2
     cov = s2 * sol[-3:, :3]
     cov = 0.5 * (cov + cov.T)
     scale_sigma = 100.0 * float(np.sqrt(max(s2 * float(g @ sol[:, 3]), 0.0)))

@@ -218,19 +218,22 @@ class StereoVO:
         self.extra.append(_Keyframe(frame, T_cw.copy(), self.track_ids.copy(), uv_l, np.where(ok_r[:, None], uv_r, 0.0),
                                     ok_r.copy(), self.twist.copy(), self._tau(uv_l), extra=True))
 
-    def _observations(self, kfs: list[_Keyframe], readout_share: float = 1.0):
+    def _observations(self, kfs: list[_Keyframe]):
         """The keyframes' observations as the adjustments take them: the points' ids, and per
-        observation its keyframe, point (index into the ids), pixels and rolling-shutter motion
-        (over ``readout_share`` of the readout)."""
+        observation its keyframe, point (index into the ids), pixels and rolling-shutter motion."""
         ids = np.unique(np.concatenate([k.ids for k in kfs]))
         of = np.concatenate([np.full(len(k.ids), f) for f, k in enumerate(kfs)])
         op = np.concatenate([np.searchsorted(ids, k.ids) for k in kfs])
-        motion = None
-        if self.readout > 0:
-            motion = motion_at(np.concatenate([np.broadcast_to(k.twist, (len(k.ids), 6)) for k in kfs]),
-                               readout_share * np.concatenate([k.tau for k in kfs]))
         return (ids, of, op, np.concatenate([k.uv_l for k in kfs]), np.concatenate([k.uv_r for k in kfs]),
-                np.concatenate([k.has_r for k in kfs]), motion)
+                np.concatenate([k.has_r for k in kfs]), self._motion(kfs))
+
+    def _motion(self, kfs: list[_Keyframe], readout_share: float = 1.0):
+        """Each observation's rolling-shutter motion (``motion_at``) over ``readout_share`` of the
+        readout, in ``_observations``' order; None with a global shutter."""
+        if self.readout <= 0:
+            return None
+        return motion_at(np.concatenate([np.broadcast_to(k.twist, (len(k.ids), 6)) for k in kfs]),
+                         readout_share * np.concatenate([k.tau for k in kfs]))
 
     def _bundle_adjust(self) -> None:
         kfs = self.keyframes[-self.s.ba_window:]
@@ -387,7 +390,7 @@ class StereoVO:
                              optional=optional, **settings)
         if fit.status == "refined" and motion is not None:  # what the readout's model leaves unsure
             fit.add_readout_error(self_calibrate(self.K, self.B, poses, self.points[ids], of, op, ul, ur, hr,
-                                                 motion=self._observations(frames, 0.5)[-1], optional=optional,
+                                                 motion=self._motion(frames, 0.5), optional=optional,
                                                  **settings))
         if fit.status == "refined":
             for k, T in zip(frames, fit.poses_cw):
