@@ -396,6 +396,12 @@ def test_exact_rolling_shutter_observations_give_back_the_lens_yaw_and_the_scale
     row_time = lambda uv: (uv[:, 1] + 0.5) / 300 - 0.5
     vo = StereoVO(K, 0.063, VOSettings(rolling_shutter_ms=30.0), row_time=row_time)
     assert all(vo.process(left, right, t).ok for t, left, right in frames)
+    # the fit has its own right matches (rig_stereo_window's 9 px), not the VO's 15 px ones
+    assert all(k.fit_r is not None for k in vo.keyframes + vo.extra)
+    assert any(np.abs(k.fit_r - k.uv_r)[k.fit_has & k.has_r].max() > 0.01 for k in vo.keyframes)
+    same = StereoVO(K, 0.063, VOSettings(rolling_shutter_ms=30.0, rig_stereo_window=15), row_time=row_time)
+    assert all(same.process(left, right, t).ok for t, left, right in frames[:4])
+    assert all(k.fit_r is None for k in same.keyframes)  # the VO's window: its matches serve
     turn = Rotation.from_rotvec([0.0, np.radians(0.003), 0.0]).as_matrix()
 
     def project(Xc):
@@ -411,6 +417,7 @@ def test_exact_rolling_shutter_observations_give_back_the_lens_yaw_and_the_scale
             uv = project(Xc)
         k.uv_l, k.tau = uv, 0.030 * row_time(uv)
         k.uv_r = np.where(k.has_r[:, None], project((Xc - [0.063, 0.0, 0.0]) @ turn.T), 0.0)
+        k.fit_r, k.fit_has = k.uv_r, k.has_r  # the fit's own right matches, exact as well
     fit = vo.self_calibrate(**rig_settings(OdometryConfig()))
     assert fit.status == "refined", fit.why
     assert fit.record()["yaw_deg"] == pytest.approx(0.003, abs=2e-5)
@@ -516,3 +523,53 @@ def test_the_self_calibration_sees_the_frames_between_keyframes_at_10_hz(walk):
     for t, left, right in frames[:30]:
         assert vo30.process(left, right, t / 3).ok  # the same frames on a 30 Hz clock
     assert not vo30.extra and len(vo30.keyframes) >= 10  # nothing between keyframes is needed
+
+
+def _edge_pair(seed: int, d_bg: int = 19, d_fg: int = 69, edge: int = 160, H: int = 120, W: int = 320, S: int = 8):
+    """A rectified pair, each view the pixel-area mean (S x S) of one scene drawn at 1/S px: a far
+    textured plane at d_bg / S px of disparity, a near one at d_fg / S px covering x < edge."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+
+    def tex():
+        t = cv2.GaussianBlur(rng.uniform(0, 1, (H * S, (W + 64) * S)).astype(np.float32), (0, 0), float(S))
+        return (t - t.mean()) / t.std() * 30
+
+    bg, fg = tex() + 110, tex() + 150
+    xs = np.arange(W * S)[None, :]
+
+    def view(sb, sf):
+        hi = np.where(xs + sf < edge * S, fg[:, 32 * S + sf:32 * S + sf + W * S], bg[:, 32 * S + sb:32 * S + sb + W * S])
+        return cv2.resize(hi, (W, H), interpolation=cv2.INTER_AREA)
+
+    return [np.clip(v + rng.normal(0, 1.5, v.shape), 0, 255).astype(np.uint8) for v in (view(0, 0), view(d_bg, d_fg))]
+
+
+def test_a_stereo_match_beside_a_nearer_surface_is_not_pulled_toward_it():
+    # A far point 4.5 px from a near surface's edge: the VO's 15 px LK window takes in the edge and
+    # its match leans toward the near disparity (which the rig's self-calibration would read as a
+    # yaw); the self-calibration's own 9 px matches do not, and match as they do far from edges.
+    from stereourban.odometry.stereo_vo import StereoVO, VOSettings
+
+    K = np.array([[300.0, 0, 160], [0, 300, 60], [0, 0, 1]])
+    pairs = [_edge_pair(seed) for seed in range(3)]
+
+    vo = StereoVO(K, 0.063, VOSettings())
+
+    def median_error(win, x):
+        errs = []
+        for left, right in pairs:
+            uv = np.stack([np.full(40, x), np.linspace(10, 110, 40)], 1).astype(np.float32)
+            uv_r, ok = vo._stereo(left, right, uv, np.full(40, 300 * 0.063 / 2.2), win=win)  # the map's guess, 0.18 px short
+            errs.append((uv[:, 0] - uv_r[:, 0] - 19 / 8)[ok])
+        e = np.concatenate(errs)
+        assert len(e) > 40
+        return float(np.median(e))
+
+    own, vos = vo.s.rig_stereo_window, vo.s.lk_window
+    assert (own, vos) == (9, 15)
+    far_from_edges = median_error(own, 250.5)
+    assert abs(far_from_edges) < 0.05 and abs(median_error(vos, 250.5) - far_from_edges) < 0.03
+    assert abs(median_error(own, 164.5) - far_from_edges) < 0.03
+    assert median_error(vos, 164.5) > 0.2

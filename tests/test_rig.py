@@ -132,3 +132,28 @@ def test_a_walk_whose_tracks_break_is_kept_not_refined_with_a_floating_scale():
     fit = self_calibrate(K, B, T, X, *(a[keep] for a in (of, op, ul, ur, hr)), min_disparity_px=0.0)
     assert fit.status == "kept" and "does not hold the walk's scale together" in fit.why, fit.why
     assert np.array_equal(fit.poses_cw, T)
+
+
+def test_a_stereo_error_each_point_keeps_over_its_frames_is_in_the_stated_uncertainty():
+    # A window matcher's error at a point (a nearer surface or a slant inside the LK window)
+    # persists over every frame that sees it: counted as independent per frame, the textbook
+    # sigma is too small for the scatter of the fits; clustered by point, it is not.
+    z_scale, z_yaw, ratios = [], [], []
+    for seed in range(6):
+        rng = np.random.default_rng(100 + seed)
+        true_w = np.radians([0.0, 0.003, 0.0])
+        T, X, of, op, ul, ur, hr = _walk(rng, true_w, noise_px=0.03, track=12, P=1500)
+        ur[:, 0] += rng.normal(0, 0.06, len(X))[op]  # each point's own persistent disparity error
+        fit = self_calibrate(K, B, T, X, of, op, ul, ur, hr, min_disparity_px=0.0)
+        assert fit.status == "refined", fit.why
+        z_scale.append(_scale_vs(fit.poses_cw, T) / fit.scale_sigma_pct)
+        z_yaw.append(np.degrees(fit.rotvec[1] - true_w[1]) / fit.sigma_deg[1])
+        ratios.append(fit.cluster_ratio)
+    assert min(ratios) > 1.5, ratios  # the textbook sigma would be a third too small or worse
+    # the stated sigma matches the fits' scatter (six draws: an rms of 1 within a factor of two)
+    assert 0.4 < np.sqrt(np.mean(np.square(z_scale))) < 1.6, z_scale
+    assert 0.4 < np.sqrt(np.mean(np.square(z_yaw))) < 1.6, z_yaw
+    # with independent noise alone the two agree
+    rng = np.random.default_rng(99)
+    T, X, of, op, ul, ur, hr = _walk(rng, np.radians([0.0, 0.003, 0.0]), noise_px=0.08)
+    assert self_calibrate(K, B, T, X, of, op, ul, ur, hr, min_disparity_px=0.0).cluster_ratio < 1.2

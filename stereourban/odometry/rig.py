@@ -19,7 +19,9 @@ segment has hundreds of keyframes.
 What it states: w's covariance (the inverse of the reduced normal matrix, scaled by the residuals'
 variance and ``sigma_inflation``) and the scale's standard deviation it implies: the variance of
 the least-squares scale of the keyframe centres, from the joint covariance, so the uncertainty of
-the yaw and that of the stereo depths both enter. Where the data cannot tell (a standing clip, a
+the yaw and that of the stereo depths both enter. Each is the larger of that textbook figure and
+the same clustered by point (a sandwich): a point's stereo error persists over the frames that
+see it, which the textbook figure counts as independent. Where the data cannot tell (a standing clip, a
 featureless corridor), the posterior yaw is no surer than the prior: the status is "kept", the
 VO's own poses stand and no correction is invented.
 """
@@ -57,6 +59,7 @@ class RigFit:
     seconds: float = 0.0
     frames_used: np.ndarray | None = None  # (F,) bool: the frames in the fit (an optional one may be left out)
     readout_scale_pct: float = 0.0  # the scale's change with half the readout in the model (add_readout_error)
+    cluster_ratio: float = 1.0  # the scale sigma clustered by point over the textbook one (at least 1)
 
     @property
     def sigma_deg(self) -> np.ndarray:
@@ -80,7 +83,8 @@ class RigFit:
         return {"status": self.status, "why": self.why, **rotation_fields(self.rotvec, self.cov),
                 "scale_sigma_pct": round(float(self.scale_sigma_pct), 4) if np.isfinite(self.scale_sigma_pct) else None,
                 "scale_change_pct": round(float(self.scale_change_pct), 4),
-                "readout_scale_pct": round(float(self.readout_scale_pct), 4), "frames": self.frames,
+                "readout_scale_pct": round(float(self.readout_scale_pct), 4),
+                "cluster_ratio": round(float(self.cluster_ratio), 3), "frames": self.frames,
                 "points": self.points_used, "observations": self.observations,
                 "reproj_px": round(float(self.reproj_px), 4)}  # no wall time: outputs are the same on every run
 
@@ -264,17 +268,29 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     w = huber(err, huber_px) * active
     _, N = sysm.normal(R, t, X, rot, w)
     var = _pixel_variance(err, active, huber_px, unknowns)
-    A, _, _ = sysm.reduced(N, 0.0, np.eye(3) * var / prior_rad**2, np.zeros(3))
+    A, _, Hpp_inv = sysm.reduced(N, 0.0, np.eye(3) * var / prior_rad**2, np.zeros(3))
     g = np.concatenate([scale_gradient(R, t)[6:], np.zeros(3)])  # the rig's angles: no direct part
     # only the rig's block of the inverse and g^T A^-1 g are needed: four solves, no inverse
     rhs = np.zeros((int(keep.sum()), 4))
     rhs[-3:, :3] = np.eye(3)
     rhs[:, 3] = g
     sol = solve(A, keep, rhs)
-    s2 = var * sigma_inflation**2
-    cov = s2 * sol[-3:, :3]
+    model = var * np.r_[np.c_[sol[-3:, :3], sol[-3:, 3]], [np.r_[sol[-3:, 3], g @ sol[:, 3]]]]
+    # the same four directions' variances clustered by point (a sandwich, A^-1 M A^-1): a point's
+    # stereo error persists over the frames that see it (the LK window's share of a nearer surface
+    # or a slant), which the textbook covariance above counts as independent every frame
+    dirs = np.zeros((6 * F + 3, 4))
+    dirs[keep] = sol
+    sc = sysm.cluster_scores(N, Hpp_inv, dirs)
+    clustered = sc.T @ sc
+    # the larger of the two per quantity (the sandwich can fall short of the noise on few points)
+    ratio = np.sqrt(np.maximum(np.diag(clustered) / np.maximum(np.diag(model), 1e-300), 1.0))
+    both = model * np.outer(ratio, ratio)
+    s2 = sigma_inflation**2
+    cov = s2 * both[:3, :3]
     cov = 0.5 * (cov + cov.T)
-    scale_sigma = 100.0 * float(np.sqrt(max(s2 * float(g @ sol[:, 3]), 0.0)))
+    scale_sigma = 100.0 * float(np.sqrt(max(s2 * both[3, 3], 0.0)))
+    cluster_ratio = float(ratio[3])
     out = np.tile(np.eye(4), (F, 1, 1))
     out[:, :3, :3], out[:, :3, 3] = R, t
     rotvec = Rotation.from_matrix(rot).as_rotvec()
@@ -299,7 +315,7 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
         X_all[rest] = ((Xc - t[f])[:, None, :] @ R[f])[:, 0, :]
     change = 100.0 * (centre_scale(out, poses_cw) - 1.0)
     return RigFit("refined", f"{P} points over {F} frames", rotvec, cov, scale_sigma, change, out, X_all, F, P,
-                  int(active.sum()), reproj)
+                  int(active.sum()), reproj, cluster_ratio=cluster_ratio)
 
 
 def _pixel_variance(err: np.ndarray, active: np.ndarray, huber_px: float, unknowns: int) -> float:

@@ -65,6 +65,7 @@ class System:
         np.add.at(Hcg, pr.f[r], np.einsum("nki,nkj->nij", Jw[r], Jg[r]))
         Hpg = np.zeros((P, 3, 3))
         np.add.at(Hpg, pr.p[r], np.einsum("nki,nkj->nij", Jpw[r], Jg[r]))
+        self.last = (res, Jc, Jg, w)  # for cluster_scores at the solution
         return res, dict(Hcc=Hcc, gc=gc, Hpp=Hpp, gp=gp, Hcp=Hcp, Hgg=Hgg, gg=gg, Hcg=Hcg, Hpg=Hpg)
 
     def reduced(self, N: dict, lam: float, prior_info: np.ndarray, prior_grad: np.ndarray):
@@ -97,6 +98,26 @@ class System:
         bg = gg - np.einsum("pki,pk->i", PinvG, gp)
         b = -np.concatenate([bc.ravel(), bg])
         return A, b, Hpp_inv
+
+    def cluster_scores(self, N: dict, Hpp_inv: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """Each point's share of the reduced gradient (the points eliminated), along the columns of
+        ``dirs`` ((6F + 3, k): directions in the camera + rig space): (P, k). Their outer products
+        summed are the meat of a sandwich covariance clustered by point, which holds whatever a
+        point's observations share (its stereo match's bias persists over every frame that sees
+        it), where the textbook covariance takes every observation as independent. Uses the
+        linearisation of the last ``normal`` call."""
+        pr, F = self.prob, self.F
+        res, Jc, Jg, w = self.last
+        wr = res * w[:, None]  # (n, 2): the M-estimator's score per residual
+        dc, dg = dirs[:6 * F].reshape(F, 6, -1), dirs[6 * F:]
+        v = np.einsum("nk,nkj,njc->nc", wr, Jc, dc[pr.f]) + np.einsum("nk,nkj,jc->nc", wr, Jg, dg)
+        out = np.asarray(pr.sum_by_point @ v)
+        # minus the points' own gradient carried into the cameras and the rig (zero at the optimum)
+        Pg = (Hpp_inv @ N["gp"][:, :, None])[:, :, 0]  # (P, 3)
+        corr = np.einsum("qij,qj->qi", N["Hcp"], Pg[self.pair_p])  # (Q, 6)
+        out -= np.asarray(self.pairs_by_point @ np.einsum("qi,qic->qc", corr, dc[self.pair_f]))
+        out -= np.einsum("pji,pj,ic->pc", N["Hpg"], Pg, dg)
+        return out
 
     def back_substitute(self, N, Hpp_inv, dc, dg):
         """The points' steps from the cameras' and the rig's."""

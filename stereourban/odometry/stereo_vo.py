@@ -57,6 +57,12 @@ class VOSettings:
     # the yaw's standard deviation falls with the observations (0.0018 -> 0.0009 degrees on the
     # benchmark's 12 s walks at 10 Hz)
     rig_observe_s: float = setting(0.1, at_least=0)
+    # the self-calibration's own stereo matches, with an LK window this size (the VO's lk_window:
+    # it takes the VO's matches). A window that takes in a nearer surface or a slant leans its
+    # match toward them, and the fit reads that as a yaw: over 12 benchmark walks -0.0014 degrees
+    # on average with the VO's 15 px matches, -0.0005 with its own 9 px ones (scatter 0.0011 ->
+    # 0.0009). The VO keeps 15 px: on degraded footage 9 px made its own scale worse
+    rig_stereo_window: int = setting(9, at_least=5, at_most=41)
     ba_window: int = setting(6, at_least=2)  # keyframes in the window (the oldest is held fixed)
     # the sensor's readout (top row to bottom row), ms; 0 = a global shutter. Each feature is then
     # seen at its row's time through the frame's motion (first order) in the pose and the BA
@@ -89,6 +95,8 @@ class _Keyframe:
     tau: np.ndarray  # each observation's row time, seconds from the frame's pose
     new: tuple = ()  # (ids, left px, right px) of the stereo points triangulated here
     extra: bool = False  # a frame between keyframes seen by the rig's self-calibration only
+    fit_r: np.ndarray | None = None  # the self-calibration's own right matches (rig_stereo_window)
+    fit_has: np.ndarray | None = None
 
 
 class StereoVO:
@@ -111,7 +119,8 @@ class StereoVO:
         self.keyframes: list[_Keyframe] = []
         self.extra: list[_Keyframe] = []  # frames between keyframes for the self-calibration (T_cw unused: self.rel)
         # (OdometryConfig's switch; a bare VOSettings has none and records them)
-        self.observe = self.s.rig_observe_s > 0 and getattr(self.s, "self_calibrate", True)
+        self.calibrating = getattr(self.s, "self_calibrate", True)
+        self.observe = self.s.rig_observe_s > 0 and self.calibrating
         self.kf_of_frame: list[int] = []  # per frame: its reference keyframe's index
         self.seen_t = -np.inf  # the time of the latest keyframe or observed frame between keyframes
         self.rel: list[np.ndarray] = []  # per frame: T_cw(frame) relative to its keyframe's T_cw
@@ -119,16 +128,19 @@ class StereoVO:
         self.last_T_cw = np.eye(4)
 
     # ------------------------------------------------------------------ stereo features
-    def _stereo(self, left: np.ndarray, right: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None):
+    def _stereo(self, left: np.ndarray, right: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None,
+                win: int | None = None):
         """Right-view matches of left pixels along the row; (uv_r, ok). ``z``: the depths the map
-        predicts (tracked points), whose disparity puts LK's start within a pixel or two."""
+        predicts (tracked points), whose disparity puts LK's start within a pixel or two; ``win``:
+        LK's window (default ``lk_window``)."""
         if len(uv) == 0:
             return np.zeros((0, 2)), np.zeros(0, bool)
+        win = win or self.s.lk_window
         if z is None:
-            uv_r, ok = _lk(left, right, uv, win=self.s.lk_window)
+            uv_r, ok = _lk(left, right, uv, win=win)
         else:
             guess = uv - np.stack([self.K[0, 0] * self.B / np.maximum(z, 1e-3), np.zeros(len(uv))], 1)
-            uv_r, ok = _lk(left, right, uv, guess=guess, levels=LEVELS_STEREO, win=self.s.lk_window)
+            uv_r, ok = _lk(left, right, uv, guess=guess, levels=LEVELS_STEREO, win=win)
         d = uv[:, 0] - uv_r[:, 0]
         ok &= (np.abs(uv[:, 1] - uv_r[:, 1]) < 0.7) & (d > self.s.min_disparity_px) & (d < 0.5 * left.shape[1])
         return uv_r, ok
@@ -208,6 +220,7 @@ class StereoVO:
         self.keyframes.append(_Keyframe(frame, T_cw.copy(), self.track_ids.copy(), uv_l,
                                         np.where(ok_r[:, None], uv_r, 0.0), ok_r.copy(), self.twist.copy(),
                                         self._tau(uv_l), (ids, new_uv, nr) if len(new_uv) else ()))
+        self._fit_matches(self.keyframes[-1], T_cw, left, rn)
         self._place_new(self.keyframes[-1])  # with the backward difference; again once the next frame is in
 
     def _add_extra(self, frame: int, T_cw: np.ndarray, left: np.ndarray, right: np.ndarray) -> None:
@@ -217,15 +230,28 @@ class StereoVO:
         uv_l = self.track_uv.astype(float).copy()
         self.extra.append(_Keyframe(frame, T_cw.copy(), self.track_ids.copy(), uv_l, np.where(ok_r[:, None], uv_r, 0.0),
                                     ok_r.copy(), self.twist.copy(), self._tau(uv_l), extra=True))
+        self._fit_matches(self.extra[-1], T_cw, left, match_brightness(right, left))
 
-    def _observations(self, kfs: list[_Keyframe]):
+    def _fit_matches(self, kf: _Keyframe, T_cw: np.ndarray, left: np.ndarray, right: np.ndarray) -> None:
+        """The self-calibration's own right matches of a keyframe's (or observed frame's) points,
+        with its window (``rig_stereo_window``), from the disparity the map predicts."""
+        if not self.calibrating or self.s.rig_stereo_window == self.s.lk_window:
+            return
+        z = self.points[kf.ids] @ T_cw[2, :3] + T_cw[2, 3]
+        uv_r, ok = self._stereo(left, right, kf.uv_l, z, win=self.s.rig_stereo_window)
+        kf.fit_r, kf.fit_has = np.where(ok[:, None], uv_r, 0.0), ok
+
+    def _observations(self, kfs: list[_Keyframe], fit: bool = False):
         """The keyframes' observations as the adjustments take them: the points' ids, and per
-        observation its keyframe, point (index into the ids), pixels and rolling-shutter motion."""
+        observation its keyframe, point (index into the ids), pixels and rolling-shutter motion.
+        ``fit``: the self-calibration's own right matches where a frame has them."""
         ids = np.unique(np.concatenate([k.ids for k in kfs]))
         of = np.concatenate([np.full(len(k.ids), f) for f, k in enumerate(kfs)])
         op = np.concatenate([np.searchsorted(ids, k.ids) for k in kfs])
-        return (ids, of, op, np.concatenate([k.uv_l for k in kfs]), np.concatenate([k.uv_r for k in kfs]),
-                np.concatenate([k.has_r for k in kfs]), self._motion(kfs))
+        own = [fit and k.fit_r is not None for k in kfs]
+        return (ids, of, op, np.concatenate([k.uv_l for k in kfs]),
+                np.concatenate([k.fit_r if o else k.uv_r for k, o in zip(kfs, own)]),
+                np.concatenate([k.fit_has if o else k.has_r for k, o in zip(kfs, own)]), self._motion(kfs))
 
     def _motion(self, kfs: list[_Keyframe], readout_share: float = 1.0):
         """Each observation's rolling-shutter motion (``motion_at``) over ``readout_share`` of the
@@ -376,15 +402,15 @@ class StereoVO:
 
     def self_calibrate(self, **settings) -> RigFit:
         """The rig's self-calibration over every keyframe of the segment so far and the frames
-        between them it observes (``rig_observe_s``; odometry/rig.py). When refined, the keyframes
-        and points take the refined values, so do the observed frames (relative to their
-        keyframes), and the other frames keep their place relative to theirs, their motion scaled
-        as the centres were. With a rolling-shutter model, a refined fit is run again with half
+        between them it observes (``rig_observe_s``; odometry/rig.py), with its own stereo matches
+        (``rig_stereo_window``). When refined, the keyframes and points take the refined values, so
+        do the observed frames (relative to their keyframes), and the other frames keep their place
+        relative to theirs, their motion scaled as the centres were. With a rolling-shutter model, a refined fit is run again with half
         the readout, and the scale's change joins its stated uncertainty (``add_readout_error``)."""
         frames = sorted(self.keyframes + self.extra, key=lambda k: k.frame)
         poses = np.stack([k.T_cw if not k.extra else self.rel[k.frame] @ self.keyframes[self.kf_of_frame[k.frame]].T_cw
                           for k in frames])
-        ids, of, op, ul, ur, hr, motion = self._observations(frames)
+        ids, of, op, ul, ur, hr, motion = self._observations(frames, fit=True)
         optional = np.array([k.extra for k in frames])
         fit = self_calibrate(self.K, self.B, poses, self.points[ids], of, op, ul, ur, hr, motion=motion,
                              optional=optional, **settings)
