@@ -394,14 +394,14 @@ def test_exact_rolling_shutter_observations_give_back_the_lens_yaw_and_the_scale
 
     frames, K, times, gt = rolling_walk
     row_time = lambda uv: (uv[:, 1] + 0.5) / 300 - 0.5
-    vo = StereoVO(K, 0.063, VOSettings(rolling_shutter_ms=30.0), row_time=row_time)
+    vo = StereoVO(K, 0.063, VOSettings(rolling_shutter_ms=30.0, rig_stereo_window=9), row_time=row_time)
     assert all(vo.process(left, right, t).ok for t, left, right in frames)
-    # the fit has its own right matches (rig_stereo_window's 9 px), not the VO's 15 px ones
+    # with its own window the fit has its own right matches, not the VO's 15 px ones
     assert all(k.fit_r is not None for k in vo.keyframes + vo.extra)
     assert any(np.abs(k.fit_r - k.uv_r)[k.fit_has & k.has_r].max() > 0.01 for k in vo.keyframes)
-    same = StereoVO(K, 0.063, VOSettings(rolling_shutter_ms=30.0, rig_stereo_window=15), row_time=row_time)
+    same = StereoVO(K, 0.063, VOSettings(rolling_shutter_ms=30.0), row_time=row_time)
     assert all(same.process(left, right, t).ok for t, left, right in frames[:4])
-    assert all(k.fit_r is None for k in same.keyframes)  # the VO's window: its matches serve
+    assert all(k.fit_r is None for k in same.keyframes)  # by default the VO's matches serve
     turn = Rotation.from_rotvec([0.0, np.radians(0.003), 0.0]).as_matrix()
 
     def project(Xc):
@@ -548,8 +548,9 @@ def _edge_pair(seed: int, d_bg: int = 19, d_fg: int = 69, edge: int = 160, H: in
 
 def test_a_stereo_match_beside_a_nearer_surface_is_not_pulled_toward_it():
     # A far point 4.5 px from a near surface's edge: the VO's 15 px LK window takes in the edge and
-    # its match leans toward the near disparity (which the rig's self-calibration would read as a
-    # yaw); the self-calibration's own 9 px matches do not, and match as they do far from edges.
+    # its match leans toward the near disparity (which the rig's self-calibration reads as a yaw);
+    # a 9 px window (rig_stereo_window can give the fit its own) does not, and matches as it does
+    # far from edges.
     from stereourban.odometry.stereo_vo import StereoVO, VOSettings
 
     K = np.array([[300.0, 0, 160], [0, 300, 60], [0, 0, 1]])
@@ -567,8 +568,8 @@ def test_a_stereo_match_beside_a_nearer_surface_is_not_pulled_toward_it():
         assert len(e) > 40
         return float(np.median(e))
 
-    own, vos = vo.s.rig_stereo_window, vo.s.lk_window
-    assert (own, vos) == (9, 15)
+    own, vos = 9, vo.s.lk_window
+    assert vos == 15
     far_from_edges = median_error(own, 250.5)
     assert abs(far_from_edges) < 0.05 and abs(median_error(vos, 250.5) - far_from_edges) < 0.03
     assert abs(median_error(own, 164.5) - far_from_edges) < 0.03

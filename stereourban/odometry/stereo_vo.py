@@ -57,12 +57,13 @@ class VOSettings:
     # the yaw's standard deviation falls with the observations (0.0018 -> 0.0009 degrees on the
     # benchmark's 12 s walks at 10 Hz)
     rig_observe_s: float = setting(0.1, at_least=0)
-    # the self-calibration's own stereo matches, with an LK window this size (the VO's lk_window:
-    # it takes the VO's matches). A window that takes in a nearer surface or a slant leans its
-    # match toward them, and the fit reads that as a yaw: over 12 benchmark walks -0.0014 degrees
-    # on average with the VO's 15 px matches, -0.0005 with its own 9 px ones (scatter 0.0011 ->
-    # 0.0009). The VO keeps 15 px: on degraded footage 9 px made its own scale worse
-    rig_stereo_window: int = setting(9, at_least=5, at_most=41)
+    # the self-calibration's own stereo matches, with an LK window this size (the VO's lk_window,
+    # the default: it takes the VO's matches). A window that takes in a nearer surface or a slant
+    # leans its match toward them, and the fit reads that as a yaw: over 12 benchmark walks whose
+    # renders average 2 x 2 rays a pixel, -0.0014 degrees on average with the VO's 15 px matches,
+    # -0.0005 with its own 9 px ones; but on the sample's one-ray renders 9 px doubled the yaw's
+    # error (-0.003 -> -0.007 degrees). The VO keeps lk_window either way
+    rig_stereo_window: int = setting(15, at_least=5, at_most=41)
     ba_window: int = setting(6, at_least=2)  # keyframes in the window (the oldest is held fixed)
     # the sensor's readout (top row to bottom row), ms; 0 = a global shutter. Each feature is then
     # seen at its row's time through the frame's motion (first order) in the pose and the BA
