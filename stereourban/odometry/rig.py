@@ -21,9 +21,9 @@ variance and ``sigma_inflation``) and the scale's standard deviation it implies:
 the least-squares scale of the keyframe centres, from the joint covariance, so the uncertainty of
 the yaw and that of the stereo depths both enter. Each is the larger of that textbook figure and
 the same clustered by point (a sandwich): a point's stereo error persists over the frames that
-see it, which the textbook figure counts as independent. Where the data cannot tell (a standing clip, a
-featureless corridor), the posterior yaw is no surer than the prior: the status is "kept", the
-VO's own poses stand and no correction is invented.
+see it, which the textbook figure counts as independent. Where the data cannot tell (a standing
+clip, a featureless corridor), the posterior yaw is no surer than the prior: the status is
+"kept", the VO's own poses stand and no correction is invented.
 """
 
 from __future__ import annotations
@@ -275,21 +275,18 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     rhs[-3:, :3] = np.eye(3)
     rhs[:, 3] = g
     sol = solve(A, keep, rhs)
-    model = var * np.r_[np.c_[sol[-3:, :3], sol[-3:, 3]], [np.r_[sol[-3:, 3], g @ sol[:, 3]]]]
-    # the same four directions' variances clustered by point (a sandwich, A^-1 M A^-1): a point's
-    # stereo error persists over the frames that see it (the LK window's share of a nearer surface
-    # or a slant), which the textbook covariance above counts as independent every frame
+    textbook = var * np.append(np.diag(sol[-3:, :3]), g @ sol[:, 3])  # variances: the three angles, the scale
+    # the same four variances clustered by point (a sandwich, A^-1 M A^-1): a point's stereo error
+    # persists over the frames that see it (the LK window's share of a nearer surface or a
+    # slant), which the textbook covariance counts as independent every frame
     dirs = np.zeros((6 * F + 3, 4))
     dirs[keep] = sol
-    sc = sysm.cluster_scores(N, Hpp_inv, dirs)
-    clustered = sc.T @ sc
+    clustered = np.sum(sysm.cluster_scores(N, Hpp_inv, dirs) ** 2, axis=0)
     # the larger of the two per quantity (the sandwich can fall short of the noise on few points)
-    ratio = np.sqrt(np.maximum(np.diag(clustered) / np.maximum(np.diag(model), 1e-300), 1.0))
-    both = model * np.outer(ratio, ratio)
-    s2 = sigma_inflation**2
-    cov = s2 * both[:3, :3]
+    ratio = np.sqrt(np.maximum(clustered / np.maximum(textbook, 1e-300), 1.0))
+    cov = sigma_inflation**2 * var * sol[-3:, :3] * np.outer(ratio[:3], ratio[:3])
     cov = 0.5 * (cov + cov.T)
-    scale_sigma = 100.0 * float(np.sqrt(max(s2 * both[3, 3], 0.0)))
+    scale_sigma = 100.0 * sigma_inflation * float(np.sqrt(max(textbook[3], 0.0))) * float(ratio[3])
     cluster_ratio = float(ratio[3])
     out = np.tile(np.eye(4), (F, 1, 1))
     out[:, :3, :3], out[:, :3, 3] = R, t

@@ -65,8 +65,8 @@ class System:
         np.add.at(Hcg, pr.f[r], np.einsum("nki,nkj->nij", Jw[r], Jg[r]))
         Hpg = np.zeros((P, 3, 3))
         np.add.at(Hpg, pr.p[r], np.einsum("nki,nkj->nij", Jpw[r], Jg[r]))
-        self.last = (res, Jc, Jg, w)  # for cluster_scores at the solution
-        return res, dict(Hcc=Hcc, gc=gc, Hpp=Hpp, gp=gp, Hcp=Hcp, Hgg=Hgg, gg=gg, Hcg=Hcg, Hpg=Hpg)
+        return res, dict(Hcc=Hcc, gc=gc, Hpp=Hpp, gp=gp, Hcp=Hcp, Hgg=Hgg, gg=gg, Hcg=Hcg, Hpg=Hpg,
+                         res=res, Jc=Jc, Jg=Jg, w=w)  # (the linearisation itself: cluster_scores)
 
     def reduced(self, N: dict, lam: float, prior_info: np.ndarray, prior_grad: np.ndarray):
         """The camera + rig system with the points eliminated: (A sparse (6F + 3)^2, b, the points'
@@ -104,11 +104,11 @@ class System:
         ``dirs`` ((6F + 3, k): directions in the camera + rig space): (P, k). Their outer products
         summed are the meat of a sandwich covariance clustered by point, which holds whatever a
         point's observations share (its stereo match's bias persists over every frame that sees
-        it), where the textbook covariance takes every observation as independent. Uses the
-        linearisation of the last ``normal`` call."""
+        it), where the textbook covariance takes every observation as independent. ``N``:
+        ``normal``'s blocks at the solution."""
         pr, F = self.prob, self.F
-        res, Jc, Jg, w = self.last
-        wr = res * w[:, None]  # (n, 2): the M-estimator's score per residual
+        Jc, Jg = N["Jc"], N["Jg"]
+        wr = N["res"] * N["w"][:, None]  # (n, 2): the M-estimator's score per residual
         dc, dg = dirs[:6 * F].reshape(F, 6, -1), dirs[6 * F:]
         v = np.einsum("nk,nkj,njc->nc", wr, Jc, dc[pr.f]) + np.einsum("nk,nkj,jc->nc", wr, Jg, dg)
         out = np.asarray(pr.sum_by_point @ v)

@@ -227,11 +227,12 @@ class StereoVO:
     def _add_extra(self, frame: int, T_cw: np.ndarray, left: np.ndarray, right: np.ndarray) -> None:
         """A frame's tracked points matched into its right view for the self-calibration."""
         z = self.points[self.track_ids] @ T_cw[2, :3] + T_cw[2, 3]
-        uv_r, ok_r = self._stereo(left, match_brightness(right, left), self.track_uv, z)
+        rn = match_brightness(right, left)
+        uv_r, ok_r = self._stereo(left, rn, self.track_uv, z)
         uv_l = self.track_uv.astype(float).copy()
         self.extra.append(_Keyframe(frame, T_cw.copy(), self.track_ids.copy(), uv_l, np.where(ok_r[:, None], uv_r, 0.0),
                                     ok_r.copy(), self.twist.copy(), self._tau(uv_l), extra=True))
-        self._fit_matches(self.extra[-1], T_cw, left, match_brightness(right, left))
+        self._fit_matches(self.extra[-1], T_cw, left, rn)
 
     def _fit_matches(self, kf: _Keyframe, T_cw: np.ndarray, left: np.ndarray, right: np.ndarray) -> None:
         """The self-calibration's own right matches of a keyframe's (or observed frame's) points,
@@ -406,8 +407,9 @@ class StereoVO:
         between them it observes (``rig_observe_s``; odometry/rig.py), with its own stereo matches
         (``rig_stereo_window``). When refined, the keyframes and points take the refined values, so
         do the observed frames (relative to their keyframes), and the other frames keep their place
-        relative to theirs, their motion scaled as the centres were. With a rolling-shutter model, a refined fit is run again with half
-        the readout, and the scale's change joins its stated uncertainty (``add_readout_error``)."""
+        relative to theirs, their motion scaled as the centres were. With a rolling-shutter model,
+        a refined fit is run again with half the readout, and the scale's change joins its stated
+        uncertainty (``add_readout_error``)."""
         frames = sorted(self.keyframes + self.extra, key=lambda k: k.frame)
         poses = np.stack([k.T_cw if not k.extra else self.rel[k.frame] @ self.keyframes[self.kf_of_frame[k.frame]].T_cw
                           for k in frames])
