@@ -16,7 +16,10 @@ Two test beds:
   rectify: clean, each nuisance, the streaming re-encode (VP9 at 12 Mb/s for 4K), all of them.
   720-px eyes are upsampled into the 640x480 view, so the clean error here is several times
   the views' (and the 960-px sample's): it shows what a nuisance adds through the real path,
-  the re-encode above all. Made once into data/bench/nuisance (about 30 minutes)."""
+  the re-encode above all. The eyes average 2 x 2 rays a pixel, as the selfcal beds do (one ray
+  aliases fine texture differently in the two eyes: on this bed that alone put a third of the
+  clean stereo matches 0.5 px off, and the self-calibrated scale at -0.95 % instead of -0.04 %).
+  Made once into data/bench/nuisance2 (2.5-10 min a bed on two cores, about 1.5 hours)."""
 
 from __future__ import annotations
 
@@ -28,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 VIEWS = Path("data/bench/nuisance-views")
-PIPELINE = Path("data/bench/nuisance")
+PIPELINE = Path("data/bench/nuisance2")  # data/bench/nuisance: the one-ray beds before 2026-12-24
 WALKS = {"turn-21": dict(preset="walk", seed=21, first_straight_m=3.0),
          "crowd-22": dict(preset="crowd", seed=22, first_straight_m=3.0),
          "left-23": dict(preset="walk", seed=23, first_straight_m=3.0, mirror=True)}
@@ -185,7 +188,7 @@ PIPELINE_CONDITIONS = {"clean": {}, "rolling_shutter": dict(rolling_shutter_ms=3
                        "stream": dict(stream_mbps_4k=12.0),
                        "camera": dict(rolling_shutter_ms=25.0, exposure_ms=6.0, exposure_samples=3, exposure_steps=3,
                                       white_balance_steps=2, eye_colour=EYE_COLOUR, stream_mbps_4k=12.0)}
-PIPELINE_BASE = dict(seconds=12.0, fps=10.0, eye_width=720, eye_height=720)
+PIPELINE_BASE = dict(seconds=12.0, fps=10.0, eye_width=720, eye_height=720, pixel_samples=2)
 
 
 def bench_pipeline() -> list[dict]:
@@ -242,13 +245,15 @@ def _selfcal_summary(fits: list[dict]) -> dict | None:
     """The self-calibrated scale, ATE and yaw error of a condition's walks (issue 27's figures)."""
     if not fits:
         return None
-    stated = [f for f in fits if f["scale_sigma_pct"] is not None]
-    return {"refined": sum(f["status"] == "refined" for f in fits),
+    from benchmarks.selfcal import coverage
+
+    refined, stated, covered = coverage([(f["status"], f["scale_error_pct"], f["scale_sigma_pct"]) for f in fits])
+    return {"refined": refined,
             "mean_scale_error_pct": round(float(np.mean([f["scale_error_pct"] for f in fits])), 3),
             "max_scale_error_pct": round(float(max(f["scale_error_pct"] for f in fits)), 3),
             "max_ate_pct": round(float(max(f["ate_pct_of_length"] for f in fits)), 3),
             "mean_yaw_error_deg": round(float(np.mean([f["yaw_error_deg"] for f in fits])), 5),
-            "two_sigma_covers": (f"{sum(f['scale_error_pct'] <= 2 * f['scale_sigma_pct'] for f in stated)} of {len(stated)}")}
+            "two_sigma_covers": f"{covered} of {stated}"}
 
 
 def bench(pipeline: bool = True) -> dict:

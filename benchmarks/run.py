@@ -35,7 +35,8 @@ alternatives and the decode floor in the same run, as JSON (benchmarks/report.js
   (`stereourban view`) against that clip's pipeline time (run `make stages` first).
 - nuisances: the VO's ATE, scale error and speed on three walks rendered clean and with a
   rolling shutter, motion blur, exposure / white-balance steps, a streaming re-encode and all
-  of them, the rolling-shutter model off and on (renders made once into data/bench/nuisance).
+  of them, the rolling-shutter model off and on (renders made once into data/bench/nuisance-views
+  and data/bench/nuisance2, whose eyes average 2 x 2 rays a pixel).
 - selfcal: the rig's self-calibration through the whole pipeline: six 960-px walks, each with its
   own lens misalignment, clean, with a camera's nuisances and streamed (and three of them streamed
   at 4K size, 1920-px eyes); scale error, ATE, the yaw

@@ -7,8 +7,9 @@ self-calibration off and on: the scale error and ATE against the renderer's trut
 yaw against the truth's residual, and whether the stated 2-sigma covers the measured scale
 error. Conditions: clean; a camera (25-30 ms rolling shutter, 6-8 ms exposure, exposure and
 white-balance steps, a colour gap between the eyes); a streaming re-encode (VP9 at 12 Mb/s for
-4K, 2 s keyframes) of 960-px eyes, and of 1920-px eyes (4K-stream size, three walks). Beds are
-rendered once into data/bench/selfcal2 (cached)."""
+4K, 2 s keyframes) of 960-px eyes, and of 1920-px eyes (4K-stream size, three walks); two walks
+48 s long, clean (rectify cuts 60 s clips: a 12 s walk has a quarter of their observations).
+Beds are rendered once into data/bench/selfcal2 (cached)."""
 
 from __future__ import annotations
 
@@ -41,10 +42,13 @@ CONDITIONS = {
     # the issue's 4K-stream size: 1920-px eyes (one ray a pixel: rectify's view reads the eye at
     # about half its resolution, which averages like the 2 x 2 rays at 960 px, at the same cost)
     "stream1920": dict(stream_mbps_4k=12.0, eye_width=1920, eye_height=1920, pixel_samples=1),
+    # a 48 s walk, nearer rectify's 60 s clips than the 12 s beds: four times the observations
+    # (the stated sigma should halve); about 20 min a bed, so two walks
+    "clean48": dict(seconds=48.0),
 }
 BASE = dict(seconds=12.0, fps=10.0, eye_width=960, eye_height=960, pixel_samples=2)
 # the walks of a condition (default every one): a 1920-px stream bed costs twice a 960-px one
-CONDITION_WALKS = {"stream1920": ("turn-41", "crowd-42", "scurve-44")}
+CONDITION_WALKS = {"stream1920": ("turn-41", "crowd-42", "scurve-44"), "clean48": ("crowd-45", "turn-41")}
 
 
 def walks_of(condition: str) -> tuple[str, ...]:
@@ -63,7 +67,7 @@ def bed(walk: str, condition: str) -> tuple[Path, Path]:
 
 
 # the readout the model is told per condition (the camera's 25 ms; 0: a global shutter)
-READOUT_MS = {"clean": 0.0, "camera": 25.0, "stream": 0.0, "stream1920": 0.0}
+READOUT_MS = {"clean": 0.0, "camera": 25.0, "stream": 0.0, "stream1920": 0.0, "clean48": 0.0}
 
 
 def make_beds(conditions=tuple(CONDITIONS)) -> None:
@@ -91,6 +95,14 @@ def bench(conditions=tuple(CONDITIONS)) -> dict:
                          conditions=CONDITIONS), "rows": rows, "summary": summarise(rows)}
 
 
+def coverage(fits: list[tuple[str, float, float | None]]) -> tuple[int, int, int]:
+    """Of fits (status, |scale error| %, stated scale sigma % or None): how many were refined, how
+    many state an uncertainty (a kept fit may not), and of those how many have the error within
+    their 2-sigma (issue 27 asks for 90 %)."""
+    stated = [(a, s) for _, a, s in fits if s is not None]
+    return sum(st == "refined" for st, _, _ in fits), len(stated), sum(a <= 2 * s for a, s in stated)
+
+
 def summarise(rows: list[dict]) -> dict:
     """Per condition, model and calibration: mean / worst |scale| and ATE, the yaw's error against
     the truth, and the share of clips whose stated 2-sigma covers the measured scale error."""
@@ -110,14 +122,14 @@ def summarise(rows: list[dict]) -> dict:
                        "mean_vo_fps": round(float(np.mean([r["vo_fps"] for r in sel])), 1)}
                 if cal:
                     yaw = [abs(r["yaw_error_deg"]) for r in sel]
-                    # the coverage of the clips that state an uncertainty (a kept fit may not)
-                    stated = [(a, r["rig"]["scale_sigma_pct"]) for a, r in zip(scale, sel)
-                              if r["rig"]["scale_sigma_pct"] is not None]
-                    rec.update(refined=sum(r["rig"]["status"] == "refined" for r in sel), stated=len(stated),
+                    refined, stated, covered = coverage([(r["rig"]["status"], a, r["rig"]["scale_sigma_pct"])
+                                                         for a, r in zip(scale, sel)])
+                    sigmas = [r["rig"]["scale_sigma_pct"] for r in sel if r["rig"]["scale_sigma_pct"] is not None]
+                    rec.update(refined=refined, stated=stated,
                                mean_abs_yaw_error_deg=round(float(np.mean(yaw)), 5),
                                max_abs_yaw_error_deg=round(float(max(yaw)), 5),
-                               mean_scale_sigma_pct=round(float(np.mean([s for _, s in stated])), 3) if stated else None,
-                               two_sigma_covers=round(float(np.mean([a <= 2 * s for a, s in stated])), 3) if stated else None,
+                               mean_scale_sigma_pct=round(float(np.mean(sigmas)), 3) if stated else None,
+                               two_sigma_covers=round(covered / stated, 3) if stated else None,
                                mean_rig_s=round(float(np.mean([r["rig_s"] for r in sel])), 2))
                 out[key] = rec
     return out

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import csv
 import shutil
+import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -18,6 +20,14 @@ from stereourban.report.view import read_recording, telemetry_off
 from stereourban.workspace import Workspace
 
 telemetry_off()  # Rerun's analytics setting, in a private config folder (nothing here reaches the network)
+
+
+def test_the_private_rerun_config_is_removed_when_the_process_exits():
+    code = ("import os; from stereourban.report.view import telemetry_off; telemetry_off(); "
+            "print(os.environ['XDG_CONFIG_HOME'])")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    folder = Path(r.stdout.strip().splitlines()[-1])
+    assert folder.name.startswith("stereourban-rerun-") and not folder.exists()
 
 
 @pytest.fixture(scope="module")

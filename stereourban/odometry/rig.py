@@ -102,7 +102,7 @@ def self_calibrate(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points:
                    obs_point: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray, has_right: np.ndarray,
                    motion=None, optional: np.ndarray | None = None, prior_deg: float = 0.01,
                    prior_mean: np.ndarray | None = None, sigma_inflation: float = 1.0, refined_ratio: float = 0.5,
-                   max_points: int = 8000, min_disparity_px: float = 3.0, min_path_m: float = 2.0,
+                   max_points: int = 40000, min_disparity_px: float = 3.0, min_path_m: float = 2.0,
                    min_keyframe_obs: int = 10, min_optional_obs: int = 40, max_scale_sigma_pct: float = 2.0,
                    huber_px: float = 1.0, reject_px: float = 3.0, rounds: int = 2, iterations: int = 10,
                    tol_rad: float = 2e-7) -> RigFit:

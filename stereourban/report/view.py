@@ -386,11 +386,16 @@ def write_all(ws: Workspace, out_dir: str | Path | None = None, predictions: str
 def telemetry_off() -> None:
     """Rerun's viewer and SDK ask to send usage analytics; ``rerun analytics disable`` keeps that
     setting in ``$XDG_CONFIG_HOME/rerun/analytics.json``. Our tests and scripts point that at a
-    private folder with analytics off (nothing here reaches the network anyway)."""
+    private folder with analytics off (nothing here reaches the network anyway), removed when the
+    process exits (each run left one in the temporary folder)."""
+    import atexit
     import json
+    import shutil
     import tempfile
 
-    cfg = Path(tempfile.mkdtemp(prefix="stereourban-rerun-")) / "rerun"
+    root = Path(tempfile.mkdtemp(prefix="stereourban-rerun-"))
+    atexit.register(shutil.rmtree, root, True)
+    cfg = root / "rerun"
     cfg.mkdir(parents=True)
     (cfg / "analytics.json").write_text(json.dumps({"analytics_enabled": False, "analytics_id": "0" * 32,
                                                    "metadata": {}, "config_file_path": str(cfg / "analytics.json"),
