@@ -66,10 +66,6 @@ def bed(walk: str, condition: str) -> tuple[Path, Path]:
     return clip_dir, BEDS / f"{name}.gt"
 
 
-# the readout the model is told per condition (the camera's 25 ms; 0: a global shutter)
-READOUT_MS = {"clean": 0.0, "camera": 25.0, "stream": 0.0, "stream1920": 0.0, "clean48": 0.0}
-
-
 def make_beds(conditions=tuple(CONDITIONS)) -> None:
     for cond in conditions:
         for walk in walks_of(cond):
@@ -88,7 +84,8 @@ def bench(conditions=tuple(CONDITIONS)) -> dict:
         for walk in walks_of(cond):
             clip_dir, gt = bed(walk, cond)
             frames = [(t, left, right) for _, t, left, right in RectifiedClip(clip_dir).pairs(gray=True)]
-            for ms in dict.fromkeys([0.0, READOUT_MS[cond]]):
+            # the model off, and told the condition's own readout where it has one (the camera's 25 ms)
+            for ms in dict.fromkeys([0.0, CONDITIONS[cond].get("rolling_shutter_ms", 0.0)]):
                 for cal in (False, True):
                     rows.append({"walk": walk, "condition": cond, **run_clip(clip_dir, gt, cal, ms, frames)})
     return {"beds": dict(BASE, walks={w: {"synth": kw, "misalignment_deg": m} for w, (kw, m) in WALKS.items()},

@@ -73,7 +73,7 @@ class OdometryConfig(VOSettings):
     # beds the 2-sigma covered every clip's scale error
     rig_sigma_inflation: float = setting(1.0, at_least=1)
     # points in the adjustment, the longest tracks first: a 12 s clip has 3,300-4,800, a 48 s one
-    # 20,000 (8,000 left its scale sigma at 0.084 % instead of 0.064 %, for 5-10 % less time)
+    # 20,000 (8,000 left its scale sigma at 0.083 % instead of 0.064 %, at about the same time)
     rig_max_points: int = setting(40000, at_least=100)
     # points created with a smaller disparity stay out (the VO's own cut biases disparities near it)
     rig_min_disparity_px: float = setting(3.0, above=0)
