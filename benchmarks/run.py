@@ -39,7 +39,7 @@ alternatives and the decode floor in the same run, as JSON (benchmarks/report.js
   and data/bench/nuisance2, whose eyes average 2 x 2 rays a pixel).
 - selfcal: the rig's self-calibration through the whole pipeline: six 960-px walks, each with its
   own lens misalignment, clean, with a camera's nuisances and streamed (and three of them streamed
-  at 4K size, 1920-px eyes); scale error, ATE, the yaw
+  at 4K size, 1920-px eyes), and the six clean and 48 s long; scale error, ATE, the yaw
   against the truth and the stated uncertainty's coverage, off and on (data/bench/selfcal2: the
   beds average 2 x 2 rays a pixel).
 - stereo_bias: the VO's stereo matches against the renderer's disparities on two of those walks

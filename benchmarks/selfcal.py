@@ -7,9 +7,9 @@ self-calibration off and on: the scale error and ATE against the renderer's trut
 yaw against the truth's residual, and whether the stated 2-sigma covers the measured scale
 error. Conditions: clean; a camera (25-30 ms rolling shutter, 6-8 ms exposure, exposure and
 white-balance steps, a colour gap between the eyes); a streaming re-encode (VP9 at 12 Mb/s for
-4K, 2 s keyframes) of 960-px eyes, and of 1920-px eyes (4K-stream size, three walks); two walks
-48 s long, clean (rectify cuts 60 s clips: a 12 s walk has a quarter of their observations).
-Beds are rendered once into data/bench/selfcal2 (cached)."""
+4K, 2 s keyframes) of 960-px eyes, and of 1920-px eyes (4K-stream size, three walks); the six
+walks 48 s long, clean (rectify cuts 60 s clips: a 12 s walk has a quarter of their
+observations). Beds are rendered once into data/bench/selfcal2 (cached)."""
 
 from __future__ import annotations
 
@@ -43,12 +43,12 @@ CONDITIONS = {
     # about half its resolution, which averages like the 2 x 2 rays at 960 px, at the same cost)
     "stream1920": dict(stream_mbps_4k=12.0, eye_width=1920, eye_height=1920, pixel_samples=1),
     # a 48 s walk, nearer rectify's 60 s clips than the 12 s beds: four times the observations
-    # (the stated sigma should halve); about 20 min a bed, so two walks
+    # (the stated sigma should halve); 13-23 min a bed
     "clean48": dict(seconds=48.0),
 }
 BASE = dict(seconds=12.0, fps=10.0, eye_width=960, eye_height=960, pixel_samples=2)
 # the walks of a condition (default every one): a 1920-px stream bed costs twice a 960-px one
-CONDITION_WALKS = {"stream1920": ("turn-41", "crowd-42", "scurve-44"), "clean48": ("crowd-45", "turn-41")}
+CONDITION_WALKS = {"stream1920": ("turn-41", "crowd-42", "scurve-44")}
 
 
 def walks_of(condition: str) -> tuple[str, ...]:
@@ -122,7 +122,10 @@ def summarise(rows: list[dict]) -> dict:
                     refined, stated, covered = coverage([(r["rig"]["status"], a, r["rig"]["scale_sigma_pct"])
                                                          for a, r in zip(scale, sel)])
                     sigmas = [r["rig"]["scale_sigma_pct"] for r in sel if r["rig"]["scale_sigma_pct"] is not None]
+                    # the scale's move with the cross-check window's matches (in the stated sigma)
+                    matcher = [abs(r["rig"].get("matcher_scale_pct", 0.0)) for r in sel if r["rig"]["status"] == "refined"]
                     rec.update(refined=refined, stated=stated,
+                               mean_abs_matcher_scale_pct=round(float(np.mean(matcher)), 3) if matcher else None,
                                mean_abs_yaw_error_deg=round(float(np.mean(yaw)), 5),
                                max_abs_yaw_error_deg=round(float(max(yaw)), 5),
                                mean_scale_sigma_pct=round(float(np.mean(sigmas)), 3) if stated else None,
@@ -140,7 +143,8 @@ def lines(report: dict) -> list[str]:
         if "refined" in v:
             covers = "-" if v["two_sigma_covers"] is None else f"{100 * v['two_sigma_covers']:.0f} %"
             line += (f"; refined {v['refined']}/{v['walks']}, yaw error {v['mean_abs_yaw_error_deg']} deg "
-                     f"(worst {v['max_abs_yaw_error_deg']}), 2-sigma covers {covers} of the {v['stated']} that state it, "
+                     f"(worst {v['max_abs_yaw_error_deg']}), 2-sigma covers {covers} of the {v['stated']} that state it "
+                     f"(mean sigma {v['mean_scale_sigma_pct']} %, the matchers' share {v.get('mean_abs_matcher_scale_pct')} %), "
                      f"fit {v['mean_rig_s']} s")
         out.append(line)
     return out

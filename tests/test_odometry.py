@@ -396,12 +396,16 @@ def test_exact_rolling_shutter_observations_give_back_the_lens_yaw_and_the_scale
     row_time = lambda uv: (uv[:, 1] + 0.5) / 300 - 0.5
     vo = StereoVO(K, 0.063, VOSettings(rolling_shutter_ms=30.0, rig_stereo_window=9), row_time=row_time)
     assert all(vo.process(left, right, t).ok for t, left, right in frames)
-    # with its own window the fit has its own right matches, not the VO's 15 px ones
-    assert all(k.fit_r is not None for k in vo.keyframes + vo.extra)
-    assert any(np.abs(k.fit_r - k.uv_r)[k.fit_has & k.has_r].max() > 0.01 for k in vo.keyframes)
-    same = StereoVO(K, 0.063, VOSettings(rolling_shutter_ms=30.0), row_time=row_time)
+    # with its own window the fit has its own right matches, not the VO's 15 px ones (which are
+    # its cross-check: no second set), for the observations the VO matched: its own where they
+    # are within a pixel of the VO's, the VO's elsewhere
+    assert all(set(k.matches) == {9} and np.array_equal(k.matches[9][1], k.has_r) for k in vo.keyframes + vo.extra)
+    gap = np.concatenate([np.abs(k.matches[9][0] - k.uv_r).max(axis=1)[k.has_r] for k in vo.keyframes])
+    assert gap.max() <= 1.0 and np.mean(gap > 0.01) > 0.3, (gap.max(), np.mean(gap > 0.01))
+    same = StereoVO(K, 0.063, VOSettings(rolling_shutter_ms=30.0, rig_stereo_window=15, rig_check_window=0),
+                    row_time=row_time)
     assert all(same.process(left, right, t).ok for t, left, right in frames[:4])
-    assert all(k.fit_r is None for k in same.keyframes)  # by default the VO's matches serve
+    assert all(not k.matches for k in same.keyframes)  # the VO's matches serve, no second window
     turn = Rotation.from_rotvec([0.0, np.radians(0.003), 0.0]).as_matrix()
 
     def project(Xc):
@@ -417,7 +421,7 @@ def test_exact_rolling_shutter_observations_give_back_the_lens_yaw_and_the_scale
             uv = project(Xc)
         k.uv_l, k.tau = uv, 0.030 * row_time(uv)
         k.uv_r = np.where(k.has_r[:, None], project((Xc - [0.063, 0.0, 0.0]) @ turn.T), 0.0)
-        k.fit_r, k.fit_has = k.uv_r, k.has_r  # the fit's own right matches, exact as well
+        k.matches[9] = (k.uv_r, k.has_r)  # the fit's own right matches, exact as well
     fit = vo.self_calibrate(**rig_settings(OdometryConfig()))
     assert fit.status == "refined", fit.why
     assert fit.record()["yaw_deg"] == pytest.approx(0.003, abs=2e-5)
@@ -482,6 +486,9 @@ def test_each_clip_says_how_sure_its_scale_is(walk):
     assert rig["status"] == "refined", rig  # a 7 m walk down a street tells the yaw
     assert 0 < rig["yaw_sigma_deg"] < 0.005 and 0 < rig["scale_sigma_pct"] < 1.0, rig
     assert abs(rig["yaw_deg"]) < 0.02  # the residual after rectify's fit: thousandths of a degree
+    # the second stereo window's move is in the stated figure (odometry.rig_check_window: the VO's 15 px)
+    seg = rig["segments"][0]
+    assert seg["matcher_scale_pct"] != 0 and seg["scale_sigma_pct"] >= abs(seg["matcher_scale_pct"]), seg
     fig = led["walk-c000"].figures
     assert fig["rig"] == rig["status"] and fig["scale_sigma_pct"] == rig["scale_sigma_pct"]
     clips = [c for v in workspace_report(ctx.workspace, GRAPH.stages)["videos"] for c in v["clips"]]

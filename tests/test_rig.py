@@ -157,3 +157,33 @@ def test_a_stereo_error_each_point_keeps_over_its_frames_is_in_the_stated_uncert
     rng = np.random.default_rng(99)
     T, X, of, op, ul, ur, hr = _walk(rng, np.radians([0.0, 0.003, 0.0]), noise_px=0.08)
     assert self_calibrate(K, B, T, X, of, op, ul, ur, hr, min_disparity_px=0.0).cluster_ratio < 1.2
+
+
+def test_a_bias_of_the_fits_stereo_matcher_that_a_second_window_does_not_share_is_in_the_stated_uncertainty():
+    # A window matcher's lean toward nearer surfaces reads far disparities large, on every point
+    # alike: a bias, which the noise's covariance (clustered or not) does not hold. The fit
+    # re-weighs its solution with a second matcher's right matches (one linear step) and states
+    # the scale's move with the noise's sigma.
+    rng = np.random.default_rng(7)
+    true_w = np.radians([0.0, 0.003, 0.0])
+    T, X, of, op, ul, ur, hr = _walk(rng, true_w, noise_px=0.05)
+    z = np.einsum("nj,nij->ni", X[op], T[of, :3, :3])[:, 2] + T[of, 2, 3]
+    lean = ur.copy()
+    lean[:, 0] -= 0.006 * (z > 15)  # far points' disparities 0.006 px too large: 0.6 % of a 20 m point's 1 px
+    noise_only = self_calibrate(K, B, T, X, of, op, ul, lean, hr, min_disparity_px=0.0)
+    fit = self_calibrate(K, B, T, X, of, op, ul, lean, hr, check=(ur, hr), min_disparity_px=0.0)
+    other = self_calibrate(K, B, T, X, of, op, ul, ur, hr, min_disparity_px=0.0)
+    assert fit.status == noise_only.status == other.status == "refined", (fit.why, other.why)
+    err = _scale_vs(fit.poses_cw, T)
+    assert abs(err) > 2 * noise_only.scale_sigma_pct, (err, noise_only.scale_sigma_pct)  # the noise's sigma misses it
+    assert abs(err) < 2 * fit.scale_sigma_pct, (err, fit.scale_sigma_pct)
+    assert np.array_equal(fit.poses_cw, noise_only.poses_cw)  # the check states, it does not correct
+    # the linear step is the refit's move with the other matches
+    refit = _scale_vs(other.poses_cw, T) - err
+    assert abs(fit.matcher_scale_pct - refit) < 0.15 * abs(refit), (fit.matcher_scale_pct, refit)
+    dyaw = np.degrees(other.rotvec[1] - fit.rotvec[1])
+    assert abs(np.degrees(fit.matcher_rotvec[1]) - dyaw) < 0.1 * abs(dyaw), (fit.record()["matcher_yaw_deg"], dyaw)
+    assert fit.sigma_deg[1] > abs(dyaw) and fit.record()["matcher_scale_pct"] == round(fit.matcher_scale_pct, 4)
+    # the same matches as the check: nothing to add
+    same = self_calibrate(K, B, T, X, of, op, ul, lean, hr, check=(lean, hr), min_disparity_px=0.0)
+    assert same.matcher_scale_pct == 0.0 and same.scale_sigma_pct == noise_only.scale_sigma_pct

@@ -60,6 +60,10 @@ class RigFit:
     frames_used: np.ndarray | None = None  # (F,) bool: the frames in the fit (an optional one may be left out)
     readout_scale_pct: float = 0.0  # the scale's change with half the readout in the model (add_readout_error)
     cluster_ratio: float = 1.0  # the scale sigma clustered by point over the textbook one (at least 1)
+    # the scale's change (%) and the rotation's (rad) with the cross-check window's stereo matches
+    # in place of the fit's (one linear step; ``check``): in the stated uncertainty
+    matcher_scale_pct: float = 0.0
+    matcher_rotvec: np.ndarray | None = None
 
     @property
     def sigma_deg(self) -> np.ndarray:
@@ -84,6 +88,9 @@ class RigFit:
                 "scale_sigma_pct": round(float(self.scale_sigma_pct), 4) if np.isfinite(self.scale_sigma_pct) else None,
                 "scale_change_pct": round(float(self.scale_change_pct), 4),
                 "readout_scale_pct": round(float(self.readout_scale_pct), 4),
+                "matcher_scale_pct": round(float(self.matcher_scale_pct), 4),
+                "matcher_yaw_deg": round(float(np.degrees(self.matcher_rotvec[1])), 6)
+                if self.matcher_rotvec is not None else None,
                 "cluster_ratio": round(float(self.cluster_ratio), 3), "frames": self.frames,
                 "points": self.points_used, "observations": self.observations,
                 "reproj_px": round(float(self.reproj_px), 4)}  # no wall time: outputs are the same on every run
@@ -100,12 +107,12 @@ def rotation_fields(rotvec: np.ndarray, cov: np.ndarray) -> dict:
 
 def self_calibrate(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points: np.ndarray, obs_frame: np.ndarray,
                    obs_point: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray, has_right: np.ndarray,
-                   motion=None, optional: np.ndarray | None = None, prior_deg: float = 0.01,
+                   motion=None, optional: np.ndarray | None = None, check=None, prior_deg: float = 0.01,
                    prior_mean: np.ndarray | None = None, sigma_inflation: float = 1.0, refined_ratio: float = 0.5,
                    max_points: int = 40000, min_disparity_px: float = 3.0, min_path_m: float = 2.0,
                    min_keyframe_obs: int = 10, min_optional_obs: int = 40, max_scale_sigma_pct: float = 2.0,
-                   huber_px: float = 1.0, reject_px: float = 3.0, rounds: int = 2, iterations: int = 10,
-                   tol_rad: float = 2e-7) -> RigFit:
+                   huber_px: float = 1.0, reject_px: float = 3.0, rounds: int = 2, iterations: int = 20,
+                   tol_rad: float = 2e-7, tol_scale: float = 1e-5) -> RigFit:
     """Adjust a segment's keyframes (world-to-camera (F, 4, 4), the first fixed), its points and
     the right lens's rotation together; observations as ``ba.bundle_adjust`` takes them.
     ``prior_mean``: the rotation's prior (rad, default none: the rectify fit), ``prior_deg`` its
@@ -117,9 +124,13 @@ def self_calibrate(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points:
     the prior's 0.01 degrees alone is about 1.3 %);
     ``optional`` (F,) bool: frames that are left out (their poses returned as given) when they
     keep fewer than ``min_optional_obs`` (frames between keyframes: with few observations their
-    pose floats, and so the stated scale, which is that of every frame's centre). The
-    status is "refined" when the posterior yaw's standard deviation is below ``refined_ratio`` of
-    the prior's, else "kept" (the VO's poses returned)."""
+    pose floats, and so the stated scale, which is that of every frame's centre);
+    ``check``: (uv_right, has_right) of a second stereo matcher for the same observations: the
+    solution's first-order move with them in place of ``uv_right`` joins the stated uncertainty
+    (a window matcher's lean toward a nearer surface is a bias the noise's covariance does not
+    hold, and which window leans less depends on the footage). The status is "refined" when the posterior yaw's standard deviation is below ``refined_ratio`` of
+    the prior's, else "kept" (the VO's poses returned). Levenberg-Marquardt stops when a step moves
+    the rig's angles by less than ``tol_rad`` and the scale by less than ``tol_scale``."""
     t0 = time.perf_counter()
     with BLAS.limit(limits=1, user_api="blas"):
         poses_cw = np.asarray(poses_cw, float)
@@ -132,11 +143,12 @@ def self_calibrate(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points:
         keep_obs = used[obs_frame]
         remap = np.cumsum(used) - 1
         mo = None if motion is None else (motion[0][keep_obs], motion[1][keep_obs])
+        ck = None if check is None else (np.asarray(check[0], float)[keep_obs], np.asarray(check[1], bool)[keep_obs])
         fit = _self_calibrate(K, baseline, poses_cw[used], np.asarray(points, float), remap[obs_frame[keep_obs]],
-                              obs_point[keep_obs], uv_left[keep_obs], uv_right[keep_obs], has_right[keep_obs], mo,
+                              obs_point[keep_obs], uv_left[keep_obs], uv_right[keep_obs], has_right[keep_obs], mo, ck,
                               prior_deg, prior_mean, sigma_inflation, refined_ratio, max_points, min_disparity_px,
                               min_path_m, min_keyframe_obs, max_scale_sigma_pct, huber_px, reject_px, rounds,
-                              iterations, tol_rad)
+                              iterations, tol_rad, tol_scale)
     if not used.all():
         full = poses_cw.copy()
         full[used] = fit.poses_cw
@@ -181,8 +193,9 @@ def _select(n_points, obs_frame, obs_point, uv_left, uv_right, has_right, min_di
 
 
 def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left, uv_right, has_right, motion,
-                    prior_deg, prior_mean, sigma_inflation, refined_ratio, max_points, min_disparity_px, min_path_m,
-                    min_keyframe_obs, max_scale_sigma_pct, huber_px, reject_px, rounds, iterations, tol_rad) -> RigFit:
+                    check, prior_deg, prior_mean, sigma_inflation, refined_ratio, max_points, min_disparity_px, min_path_m,
+                    min_keyframe_obs, max_scale_sigma_pct, huber_px, reject_px, rounds, iterations, tol_rad,
+                    tol_scale) -> RigFit:
     F = len(poses_cw)
     prior_rad = np.radians(prior_deg)
     w0 = np.zeros(3) if prior_mean is None else np.asarray(prior_mean, float)
@@ -235,7 +248,7 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     active = np.ones(sysm.n, bool)
     for _ in range(rounds):
         info = prior_info(err, active)  # the noise of the observations left in
-        lam = 1e-4
+        lam = 1e-5
         cost, err = cost_of(R, t, X, rot, active)
         for _ in range(iterations):
             w = huber(err, huber_px) * active
@@ -251,14 +264,19 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
             cost2, err2 = cost_of(R2, t2, X2, rot2, active)
             if np.isfinite(cost2) and cost2 < cost:
                 # the scale-yaw direction is flat (a 1-sigma move changes the cost by a few 1e-6 of it),
-                # so a cost-change stop ends early there: stop on the step itself
-                done = np.abs(dg).max() < tol_rad and np.abs(dc).max() < 1e3 * tol_rad
+                # so a cost-change stop ends early there: stop on the step itself, the rig's and
+                # the scale's (what the clip states; a long clip's last frames can bend on slowly)
+                done = np.abs(dg).max() < tol_rad and abs(scale_gradient(R, t) @ dc.ravel()) < tol_scale
                 R, t, X, rot, cost, err = R2, t2, X2, rot2, cost2, err2
-                lam = max(lam / 10, 1e-7)
-                if done:
+                # the damping falls and rises gently: by tens, a 48 s clip's steps went back and
+                # forth between a rejected Gauss-Newton step and a damped one (the scale-yaw
+                # direction's curvature is about 1e-6 of the diagonal's, so a damped step hardly
+                # moves along it) and stopped 0.0008 degrees short of the optimum
+                lam = max(lam / 3, 1e-7)
+                if done and lam < 1e-5:  # (a heavily damped step is small for that alone)
                     break
             else:
-                lam *= 10
+                lam *= 4
         bad = np.bincount(prob.p, err > reject_px, P) > 0
         if not (active & bad[prob.p]).any():
             break
@@ -271,16 +289,19 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     A, _, Hpp_inv = sysm.reduced(N, 0.0, np.eye(3) * var / prior_rad**2, np.zeros(3))
     g = np.concatenate([scale_gradient(R, t)[6:], np.zeros(3)])  # the rig's angles: no direct part
     # only the rig's block of the inverse and g^T A^-1 g are needed: four solves, no inverse
-    rhs = np.zeros((int(keep.sum()), 4))
+    rhs = np.zeros((int(keep.sum()), 4 + (check is not None)))
     rhs[-3:, :3] = np.eye(3)
     rhs[:, 3] = g
+    if check is not None:  # and the step the cross-check's right matches would take the solution by
+        rhs[:, 4] = sysm.rhs_of(N, Hpp_inv, _match_change(sysm, uv_right[take], has_right[take], check[0][take],
+                                                          check[1][take], huber_px))[keep]
     sol = solve(A, keep, rhs)
     textbook = var * np.append(np.diag(sol[-3:, :3]), g @ sol[:, 3])  # variances: the three angles, the scale
     # the same four variances clustered by point (a sandwich, A^-1 M A^-1): a point's stereo error
     # persists over the frames that see it (the LK window's share of a nearer surface or a
     # slant), which the textbook covariance counts as independent every frame
     dirs = np.zeros((6 * F + 3, 4))
-    dirs[keep] = sol
+    dirs[keep] = sol[:, :4]
     clustered = np.sum(sysm.cluster_scores(N, Hpp_inv, dirs) ** 2, axis=0)
     # the larger of the two per quantity (the sandwich can fall short of the noise on few points)
     ratio = np.sqrt(np.maximum(clustered / np.maximum(textbook, 1e-300), 1.0))
@@ -311,8 +332,25 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
         Xc = (poses_cw[f, :3, :3] @ points[rest][:, :, None])[:, :, 0] + poses_cw[f, :3, 3]
         X_all[rest] = ((Xc - t[f])[:, None, :] @ R[f])[:, 0, :]
     change = 100.0 * (centre_scale(out, poses_cw) - 1.0)
-    return RigFit("refined", f"{P} points over {F} frames", rotvec, cov, scale_sigma, change, out, X_all, F, P,
-                  int(active.sum()), reproj, cluster_ratio=cluster_ratio)
+    fit = RigFit("refined", f"{P} points over {F} frames", rotvec, cov, scale_sigma, change, out, X_all, F, P,
+                 int(active.sum()), reproj, cluster_ratio=cluster_ratio)
+    if check is not None:  # the matchers' disagreement: a systematic share of the stated uncertainty
+        fit.matcher_rotvec, fit.matcher_scale_pct = sol[-3:, 4].copy(), 100.0 * float(g @ sol[:, 4])
+        fit.cov = cov + np.outer(fit.matcher_rotvec, fit.matcher_rotvec)
+        fit.scale_sigma_pct = float(np.hypot(scale_sigma, fit.matcher_scale_pct))
+    return fit
+
+
+def _match_change(sysm: System, uv_right, has_right, uv_check, has_check, huber_px: float) -> np.ndarray:
+    """The residuals' change (n, 2) with the cross-check's right matches in place of the fit's:
+    the right rows both matchers found within ``huber_px`` of each other (a larger gap is a
+    mismatch of one of them, not a window's lean), zero elsewhere."""
+    r = np.flatnonzero(has_right)  # the Problem's right rows, in order
+    du = uv_check[r] - uv_right[r]
+    ok = has_check[r] & (np.abs(du).max(axis=1) <= huber_px)
+    e = np.zeros((sysm.n, 2))
+    e[sysm.prob.n_left + np.flatnonzero(ok)] = -du[ok]  # a residual is the projection minus the pixel
+    return e
 
 
 def _pixel_variance(err: np.ndarray, active: np.ndarray, huber_px: float, unknowns: int) -> float:

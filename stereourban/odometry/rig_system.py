@@ -66,7 +66,7 @@ class System:
         Hpg = np.zeros((P, 3, 3))
         np.add.at(Hpg, pr.p[r], np.einsum("nki,nkj->nij", Jpw[r], Jg[r]))
         return res, dict(Hcc=Hcc, gc=gc, Hpp=Hpp, gp=gp, Hcp=Hcp, Hgg=Hgg, gg=gg, Hcg=Hcg, Hpg=Hpg,
-                         res=res, Jc=Jc, Jg=Jg, w=w)  # (the linearisation itself: cluster_scores)
+                         res=res, Jc=Jc, Jp=Jp, Jg=Jg, w=w)  # (the linearisation itself: cluster_scores, rhs_of)
 
     def reduced(self, N: dict, lam: float, prior_info: np.ndarray, prior_grad: np.ndarray):
         """The camera + rig system with the points eliminated: (A sparse (6F + 3)^2, b, the points'
@@ -93,11 +93,26 @@ class System:
         Acc = (bsr_matrix((Hcc, np.arange(F), np.arange(F + 1)), shape=(6 * F, 6 * F)) - Ysp @ Hsp.T).tocsr()
         Acg = csr_matrix(Scg.reshape(6 * F, 3))
         A = sparse_bmat([[Acc, Acg], [Acg.T, csr_matrix(Agg)]], format="csc")
-        bc = N["gc"].copy()
+        return A, self._rhs(Yq, PinvG, N["gc"], gp, gg), Hpp_inv
+
+    def _rhs(self, Yq, PinvG, gc, gp, gg) -> np.ndarray:
+        """The reduced right-hand side (6F + 3,) of the gradients of the cameras (F, 6), the points
+        (P, 3) and the rig (3,): the points eliminated through Yq = Hcp Hpp^-1 and PinvG = Hpp^-1 Hpg."""
+        bc = gc.copy()
         np.add.at(bc, self.pair_f, -(Yq @ gp[self.pair_p][:, :, None])[:, :, 0])
-        bg = gg - np.einsum("pki,pk->i", PinvG, gp)
-        b = -np.concatenate([bc.ravel(), bg])
-        return A, b, Hpp_inv
+        return -np.concatenate([bc.ravel(), gg - np.einsum("pki,pk->i", PinvG, gp)])
+
+    def rhs_of(self, N: dict, Hpp_inv: np.ndarray, e: np.ndarray) -> np.ndarray:
+        """The reduced right-hand side a change ``e`` (n, 2) of the residuals makes at the
+        linearisation ``N`` (``normal``'s blocks, with its weights): solved with the reduced matrix,
+        the Gauss-Newton step the changed observations would take the solution by."""
+        pr = self.prob
+        we = e * N["w"][:, None]
+        gc = np.zeros((self.F, 6))
+        np.add.at(gc, pr.f, np.einsum("nki,nk->ni", N["Jc"], we))
+        gp = np.asarray(pr.sum_by_point @ np.einsum("nki,nk->ni", N["Jp"], we))
+        gg = np.einsum("nki,nk->i", N["Jg"], we)
+        return self._rhs(N["Hcp"] @ Hpp_inv[self.pair_p], Hpp_inv @ N["Hpg"], gc, gp, gg)
 
     def cluster_scores(self, N: dict, Hpp_inv: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """Each point's share of the reduced gradient (the points eliminated), along the columns of

@@ -14,7 +14,7 @@ Poses are camera-to-world (OpenCV axes) in the segment's world frame: its first 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -30,7 +30,12 @@ from .rig import RigFit, self_calibrate
 # velocity pose (a turn's surprise is tens of pixels), stereo from the map's depth (a pixel or
 # two). Without a prediction (new corners' stereo) LK's default 3. Each level costs ~15 %.
 LEVELS_TRACK, LEVELS_STEREO = 2, 1
+# the self-calibration takes its own window's stereo match where it is within this of the VO's (px)
+AGREE_PX = 1.0
 
+
+def _window_or_off(v: int) -> str:
+    return "" if v == 0 or v >= 5 else "0 (off) or a window of 5 px or more"
 
 
 @dataclass
@@ -57,13 +62,18 @@ class VOSettings:
     # the yaw's standard deviation falls with the observations (0.0018 -> 0.0009 degrees on the
     # benchmark's 12 s walks at 10 Hz)
     rig_observe_s: float = setting(0.1, at_least=0)
-    # the self-calibration's own stereo matches, with an LK window this size (the VO's lk_window,
-    # the default: it takes the VO's matches). A window that takes in a nearer surface or a slant
-    # leans its match toward them, and the fit reads that as a yaw: over 12 benchmark walks whose
-    # renders average 2 x 2 rays a pixel, -0.0014 degrees on average with the VO's 15 px matches,
-    # -0.0005 with its own 9 px ones; but on the sample's one-ray renders 9 px doubled the yaw's
-    # error (-0.003 -> -0.007 degrees). The VO keeps lk_window either way
-    rig_stereo_window: int = setting(15, at_least=5, at_most=41)
+    # the self-calibration's own stereo matches, with an LK window this size, where they are
+    # within 1 px (AGREE_PX) of the VO's (the VO's elsewhere; the VO keeps lk_window either way). A
+    # window that takes in a nearer surface or a slant leans its match toward them, and the fit
+    # reads that as a yaw: on the benchmark's clean 12 s walks (renders averaging 2 x 2 rays a
+    # pixel) the yaw's error is 0.0017 degrees on average with the VO's 15 px matches, 0.0007
+    # with 9 px ones (the sample's one-ray renders alias, and there 9 px is the worse)
+    rig_stereo_window: int = setting(9, at_least=5, at_most=41)
+    # a second stereo window (default the VO's own matches): the fit's solution re-weighed with
+    # its matches of the same observations (one linear step), and how far the scale moves joins
+    # the stated uncertainty (odometry/rig.py): which window leans less is not known for a clip,
+    # and the noise's covariance holds none of it. 0, or the fit's own window: no cross-check
+    rig_check_window: int = setting(15, at_least=0, at_most=41, rule=_window_or_off)
     ba_window: int = setting(6, at_least=2)  # keyframes in the window (the oldest is held fixed)
     # the sensor's readout (top row to bottom row), ms; 0 = a global shutter. Each feature is then
     # seen at its row's time through the frame's motion (first order) in the pose and the BA
@@ -96,8 +106,9 @@ class _Keyframe:
     tau: np.ndarray  # each observation's row time, seconds from the frame's pose
     new: tuple = ()  # (ids, left px, right px) of the stereo points triangulated here
     extra: bool = False  # a frame between keyframes seen by the rig's self-calibration only
-    fit_r: np.ndarray | None = None  # the self-calibration's own right matches (rig_stereo_window)
-    fit_has: np.ndarray | None = None
+    # the self-calibration's own right matches by LK window (rig_stereo_window, rig_check_window):
+    # window -> (right px, matched); the VO's own (lk_window) are uv_r, has_r
+    matches: dict = field(default_factory=dict)
 
 
 class StereoVO:
@@ -234,26 +245,45 @@ class StereoVO:
                                     ok_r.copy(), self.twist.copy(), self._tau(uv_l), extra=True))
         self._fit_matches(self.extra[-1], T_cw, left, rn)
 
+    def _fit_windows(self) -> list[int]:
+        """The LK windows the self-calibration matches with beyond the VO's own: its own
+        (``rig_stereo_window``) and its cross-check's (``rig_check_window``)."""
+        if not self.calibrating:
+            return []
+        wins = [self.s.rig_stereo_window] + ([self.s.rig_check_window] if self.s.rig_check_window else [])
+        return [w for w in dict.fromkeys(wins) if w != self.s.lk_window]
+
     def _fit_matches(self, kf: _Keyframe, T_cw: np.ndarray, left: np.ndarray, right: np.ndarray) -> None:
         """The self-calibration's own right matches of a keyframe's (or observed frame's) points,
-        with its window (``rig_stereo_window``), from the disparity the map predicts."""
-        if not self.calibrating or self.s.rig_stereo_window == self.s.lk_window:
+        with each of its windows (``_fit_windows``), from the disparity the map predicts: where
+        one is missing or more than ``AGREE_PX`` from the VO's match, the VO's serves (a gap that
+        large is a mismatch of one of the two, not a window's lean, and a fit on every small
+        window's match took the sample's noisier one-ray renders 0.5 % off)."""
+        wins = self._fit_windows()
+        if not wins:
             return
         z = self.points[kf.ids] @ T_cw[2, :3] + T_cw[2, 3]
-        uv_r, ok = self._stereo(left, right, kf.uv_l, z, win=self.s.rig_stereo_window)
-        kf.fit_r, kf.fit_has = np.where(ok[:, None], uv_r, 0.0), ok
+        for win in wins:
+            uv_r, ok = self._stereo(left, right, kf.uv_l, z, win=win)
+            agree = ok & kf.has_r & (np.abs(uv_r - kf.uv_r).max(axis=1) <= AGREE_PX)
+            kf.matches[win] = (np.where(agree[:, None], uv_r, kf.uv_r), kf.has_r)
 
-    def _observations(self, kfs: list[_Keyframe], fit: bool = False):
+    def _observations(self, kfs: list[_Keyframe], window: int | None = None):
         """The keyframes' observations as the adjustments take them: the points' ids, and per
         observation its keyframe, point (index into the ids), pixels and rolling-shutter motion.
-        ``fit``: the self-calibration's own right matches where a frame has them."""
+        ``window``: the right matches of that LK window where a frame has them (the VO's own
+        elsewhere)."""
         ids = np.unique(np.concatenate([k.ids for k in kfs]))
         of = np.concatenate([np.full(len(k.ids), f) for f, k in enumerate(kfs)])
         op = np.concatenate([np.searchsorted(ids, k.ids) for k in kfs])
-        own = [fit and k.fit_r is not None for k in kfs]
-        return (ids, of, op, np.concatenate([k.uv_l for k in kfs]),
-                np.concatenate([k.fit_r if o else k.uv_r for k, o in zip(kfs, own)]),
-                np.concatenate([k.fit_has if o else k.has_r for k, o in zip(kfs, own)]), self._motion(kfs))
+        ur, hr = self._right(kfs, window)
+        return ids, of, op, np.concatenate([k.uv_l for k in kfs]), ur, hr, self._motion(kfs)
+
+    @staticmethod
+    def _right(kfs: list[_Keyframe], window: int | None) -> tuple[np.ndarray, np.ndarray]:
+        """The frames' right matches with LK window ``window`` where they have them, stacked."""
+        got = [k.matches.get(window, (k.uv_r, k.has_r)) for k in kfs]
+        return np.concatenate([g[0] for g in got]), np.concatenate([g[1] for g in got])
 
     def _motion(self, kfs: list[_Keyframe], readout_share: float = 1.0):
         """Each observation's rolling-shutter motion (``motion_at``) over ``readout_share`` of the
@@ -413,10 +443,12 @@ class StereoVO:
         frames = sorted(self.keyframes + self.extra, key=lambda k: k.frame)
         poses = np.stack([k.T_cw if not k.extra else self.rel[k.frame] @ self.keyframes[self.kf_of_frame[k.frame]].T_cw
                           for k in frames])
-        ids, of, op, ul, ur, hr, motion = self._observations(frames, fit=True)
+        ids, of, op, ul, ur, hr, motion = self._observations(frames, window=self.s.rig_stereo_window)
         optional = np.array([k.extra for k in frames])
+        cw = self.s.rig_check_window
+        check = self._right(frames, cw) if cw and cw != self.s.rig_stereo_window else None
         fit = self_calibrate(self.K, self.B, poses, self.points[ids], of, op, ul, ur, hr, motion=motion,
-                             optional=optional, **settings)
+                             optional=optional, check=check, **settings)
         if fit.status == "refined" and motion is not None:  # what the readout's model leaves unsure
             fit.add_readout_error(self_calibrate(self.K, self.B, poses, self.points[ids], of, op, ul, ur, hr,
                                                  motion=self._motion(frames, 0.5), optional=optional,
