@@ -1,6 +1,7 @@
 """The shard stage on a rendered walk: contract columns, labels against the renderer's ground
 truth, depth and tracks against the true geometry, reproducible and atomic shards, readers."""
 
+import gc
 import hashlib
 
 import numpy as np
@@ -198,6 +199,10 @@ def test_the_torch_dataset_reads_rows_at_random(walk):
     assert s["timestamp_s"] == pytest.approx(3.0)
     loader = torch.utils.data.DataLoader(ds, batch_size=2, sampler=GroupedSampler(ds, seed=1), num_workers=2,
                                          collate_fn=collate)
+    # the workers are forked: garbage an earlier test left (a PyAV decoder with its threads, in a
+    # kept traceback's cycle) is freed here, not in a worker, where its threads do not exist and
+    # freeing it waited forever (seen once in a whole-suite run)
+    gc.collect()
     seen = sorted(t for b in loader for t in b["timestamp_s"])
     assert seen == pytest.approx([2.0, 2.5, 3.0])
 

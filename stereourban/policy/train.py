@@ -13,6 +13,7 @@ the chosen checkpoint). Running again on the same RUN resumes from its last chec
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import math
 import random
@@ -240,6 +241,8 @@ def train(shards: str | Path, run_dir: str | Path, tc: TrainConfig, mc: PolicyCo
     loader = torch.utils.data.DataLoader(ds, batch_size=tc.batch_size, sampler=sampler, num_workers=tc.num_workers,
                                          collate_fn=collate, drop_last=len(ds) >= tc.batch_size,
                                          persistent_workers=tc.num_workers > 0)
+    if tc.num_workers:  # forked workers: garbage with live threads (a PyAV decoder) is freed here, not there
+        gc.collect()
     per_epoch = max(1, len(loader))
     best = read_best(run)
     extra = {"preset": preset, "reduce": tc.reduce, "track_grid": ds.record["config"].get("track_grid"),
