@@ -128,9 +128,10 @@ def self_calibrate(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points:
     ``check``: (uv_right, has_right) of a second stereo matcher for the same observations: the
     solution's first-order move with them in place of ``uv_right`` joins the stated uncertainty
     (a window matcher's lean toward a nearer surface is a bias the noise's covariance does not
-    hold, and which window leans less depends on the footage). The status is "refined" when the posterior yaw's standard deviation is below ``refined_ratio`` of
-    the prior's, else "kept" (the VO's poses returned). Levenberg-Marquardt stops when a step moves
-    the rig's angles by less than ``tol_rad`` and the scale by less than ``tol_scale``."""
+    hold, and which window leans less depends on the footage). The status is "refined" when the
+    posterior yaw's standard deviation is below ``refined_ratio`` of the prior's, else "kept" (the
+    VO's poses returned). Levenberg-Marquardt stops when a step moves the rig's angles by less than
+    ``tol_rad`` and the scale by less than ``tol_scale``."""
     t0 = time.perf_counter()
     with BLAS.limit(limits=1, user_api="blas"):
         poses_cw = np.asarray(poses_cw, float)

@@ -107,7 +107,8 @@ class _Keyframe:
     new: tuple = ()  # (ids, left px, right px) of the stereo points triangulated here
     extra: bool = False  # a frame between keyframes seen by the rig's self-calibration only
     # the self-calibration's own right matches by LK window (rig_stereo_window, rig_check_window):
-    # window -> (right px, matched); the VO's own (lk_window) are uv_r, has_r
+    # window -> (right px, matched): the window's match where within AGREE_PX of the VO's, else
+    # the VO's, for the observations the VO matched (has_r); the VO's own (lk_window): uv_r, has_r
     matches: dict = field(default_factory=dict)
 
 
