@@ -47,6 +47,12 @@ alternatives and the decode floor in the same run, as JSON (benchmarks/report.js
   and the VO's scale with its own matches, the true ones, and the true ones plus noise kept by a
   cut on the noisy or the true disparity, and self-calibrated free and with the yaw held at the
   truth: what the scale bias is made of.
+- selfcal_truth: what the self-calibrated yaw error is made of, on four of the selfcal walks
+  (clean, 12 s and 48 s) by exact truth (the bed's scene ray cast from rectify's pinhole at every
+  frame the fit sees): the fit again with its right matches, its left tracks, both or only the
+  exact observations; the stereo matches' errors far from depth edges and leaning toward a nearer
+  surface, re-matched with 5-21 px windows and three photometric treatments; the left tracks'
+  drift by age.
 """
 
 from __future__ import annotations
@@ -110,7 +116,7 @@ def bench_decode_and_probe(video: Path) -> dict:
 
 
 SECTIONS = ("rectify", "real_sources", "odometry", "shards", "scale_out", "policy", "synth", "report", "training",
-            "nuisances", "selfcal", "stereo_bias")
+            "nuisances", "selfcal", "stereo_bias", "selfcal_truth")
 
 
 def main() -> None:
@@ -205,6 +211,10 @@ def main() -> None:
         from benchmarks import stereo_bias as stb
 
         report["stereo_bias"] = stb.bench()
+    if want("selfcal_truth"):  # issue 27: what the self-calibrated yaw error is made of
+        from benchmarks import selfcal_truth as stt
+
+        report["selfcal_truth"] = stt.bench()
     if want("training"):
         from benchmarks import training as tb
 
@@ -237,6 +247,11 @@ def main() -> None:
         from benchmarks.selfcal import lines as selfcal_lines
 
         for line in selfcal_lines(report["selfcal"]):
+            say(line)
+    if report.get("selfcal_truth"):
+        from benchmarks.selfcal_truth import lines as truth_lines
+
+        for line in truth_lines(report["selfcal_truth"]):
             say(line)
     if report.get("nuisances"):
         from benchmarks.nuisances import lines as nuisance_lines
