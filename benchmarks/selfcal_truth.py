@@ -25,7 +25,7 @@ at the left pixel the VO tracked (not a range map's pixel, nor only every tenth 
   (between the equirect eyes and the pinhole views, or in the matcher on any render).
 
 Walks: the four selfcal walks that are not mirrored (a mirrored walk's images are flipped renders
-of the mirrored world), clean, 12 s and 48 s. About 1.5 min a 12 s walk, 8 min a 48 s one.
+of the mirrored world), clean, 12 s and 48 s. About a minute a 12 s walk, 7-8 min a 48 s one.
 """
 
 from __future__ import annotations
