@@ -52,7 +52,7 @@ alternatives and the decode floor in the same run, as JSON (benchmarks/report.js
   frame the fit sees): the fit again with its right matches, its left tracks, both or only the
   exact observations; the stereo matches' errors far from depth edges and leaning toward a nearer
   surface, re-matched with 5-21 px windows and three photometric treatments; the left tracks'
-  drift by age.
+  drift by age; the rectified views against pinhole views of the same cameras rendered straight.
 """
 
 from __future__ import annotations

@@ -41,6 +41,12 @@ SLID_PX = 3.0  # a track farther than this from its truth slid or moved: kept as
 EYE_GAIN = 1.035  # the renderer's right eye exposes this much brighter (synth/video.py)
 
 
+def _pairs_at(frames: list, fps: float, wanted) -> dict:
+    """The (left, right) views of the source frames ``wanted``, by source frame."""
+    wanted = set(np.asarray(wanted).tolist())
+    return {int(round(t * fps)): (left, right) for t, left, right in frames if int(round(t * fps)) in wanted}
+
+
 def _depth_flags(inv_z: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, ...]:
     """At left pixels ``uv`` of a frame's exact 1/z map: 1/z (bilinear: exact on a plane, whose
     1/z is affine in the pixel), the distance to the nearest depth edge (a 5 % jump of 1/z between
@@ -100,9 +106,7 @@ def attribute(walk: str, condition: str) -> dict:
     track(vo, frames)
     vo_s = time.perf_counter() - t0
     # the fit's inputs, as StereoVO.self_calibrate builds them (a global shutter: no motion)
-    kfs = sorted(vo.keyframes + vo.extra, key=lambda k: k.frame)
-    poses = np.stack([k.T_cw if not k.extra else vo.rel[k.frame] @ vo.keyframes[vo.kf_of_frame[k.frame]].T_cw
-                      for k in kfs])
+    kfs, poses = vo.rig_frames()
     ids, of, op, ul, ur, hr, _ = vo._observations(kfs, window=vo.s.rig_stereo_window)
     optional = np.array([k.extra for k in kfs])
     settings = rig_settings(ocfg)
@@ -133,15 +137,15 @@ def attribute(walk: str, condition: str) -> dict:
 
     def right_of(uv, depth):  # the right match of a left pixel at a depth, the residual rotation applied
         P = (np.c_[uv, np.ones(len(uv))] @ Kinv.T) * depth[:, None]
-        Pr = (P - [B, 0.0, 0.0]) @ Rw.T
-        return np.stack([Pr[:, 0] / Pr[:, 2] * f + K[0, 2], Pr[:, 1] / Pr[:, 2] * K[1, 1] + K[1, 2]], 1)
+        return cam.project((P - [B, 0.0, 0.0]) @ Rw.T)
 
     ur_exact = right_of(ul, np.where(known, z, 1.0))
     err = ur[:, 0] - ur_exact[:, 0]
     stereo = known & hr & (np.abs(err) < 1.0)
-    # each point's true path from its first observation
-    first = np.full(len(ids), np.iinfo(np.int64).max)
-    np.minimum.at(first, op, of)
+    # each point's true path from its first observation (_select's first frames; its take and
+    # right-match masks are the observations the fit uses)
+    first, _, _, fit_takes, fit_right = _select(len(ids), of, op, ul, ur, hr, settings["min_disparity_px"],
+                                                settings["max_points"])
     is_first = of == first[op]
     Xw = np.full((len(ids), 3), np.nan)
     fo = np.flatnonzero(is_first & known)
@@ -152,7 +156,7 @@ def attribute(walk: str, condition: str) -> dict:
     Tcw = np.linalg.inv(left_wc[frame_of[of]])
     Xc = np.einsum("nij,nj->ni", Tcw[:, :3, :3], np.nan_to_num(Xw[op])) + Tcw[:, :3, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
-        ul_true = np.stack([Xc[:, 0] / Xc[:, 2] * f + K[0, 2], Xc[:, 1] / Xc[:, 2] * K[1, 1] + K[1, 2]], 1)
+        ul_true = cam.project(Xc)
     ur_true = right_of(ul_true, Xc[:, 2])
     drift = ul - ul_true
     on_path = has & (Xc[:, 2] > 0.3) & (np.abs(drift) < SLID_PX).all(1)
@@ -177,9 +181,7 @@ def attribute(walk: str, condition: str) -> dict:
     fit_s = time.perf_counter() - t0
 
     far = stereo & (dist >= 8)
-    # of those, what the fit takes (points created at its min disparity, not the creating match)
-    picked = _select(len(ids), of, op, ul, ur, hr, settings["min_disparity_px"], settings["max_points"])
-    taken = far & picked[3] & picked[4]
+    taken = far & fit_takes & fit_right  # of those, the fit's own (not the creating match)
     ground, upright = taken & (down > 0.004), taken & (np.abs(down) < 0.001)
     lean = stereo & background & (dist < 4)
     age = frame_of[of] - frame_of[first[op]]
@@ -195,8 +197,7 @@ def attribute(walk: str, condition: str) -> dict:
                          "mean_radial_px": round(float(radial[b].mean()), 4)})
     # the matches again on every eighth fit frame: window and photometry, far from edges
     rematch = {}
-    keep = set(frame_of[::8].tolist())
-    pairs = {int(round(t * cfg.fps)): (left, right) for t, left, right in frames if int(round(t * cfg.fps)) in keep}
+    pairs = _pairs_at(frames, cfg.fps, frame_of[::8])
     for fi, fr in enumerate(frame_of):
         m = np.flatnonzero((of == fi) & far)
         if fr not in pairs or not len(m):
@@ -241,7 +242,7 @@ def _against_direct_renders(ren, cal, K, B, Rw, left_wc, times, frames, fps, fra
     rectified views at the tracked points far from edges (left: at the left pixel, right: at its
     exact match): how far each rectified view sits from its direct render (px, along the row),
     the direct renders' own stereo error and the rectified views', overall and by thirds of the
-    view's width (where the pinhole view reads its equirect eye magnified: the outer thirds)."""
+    view's width (on the beds measured, the offset sits in the left third)."""
     import cv2
 
     from stereourban.geometry.camera import Pinhole
@@ -256,8 +257,7 @@ def _against_direct_renders(ren, cal, K, B, Rw, left_wc, times, frames, fps, fra
         y = cv2.resize((rgb * 255.0) @ luma, (W, H), interpolation=cv2.INTER_AREA)
         return np.clip(y + 0.5, 0, 255).astype(np.uint8)
 
-    keep = set(frame_of[::every].tolist())
-    pairs = {int(round(t * fps)): (left, right) for t, left, right in frames if int(round(t * fps)) in keep}
+    pairs = _pairs_at(frames, fps, frame_of[::every])
     got: dict[str, list] = {}
     for fi, fr in enumerate(frame_of):
         m = np.flatnonzero((of == fi) & far)

@@ -411,8 +411,7 @@ def test_exact_rolling_shutter_observations_give_back_the_lens_yaw_and_the_scale
     def project(Xc):
         return Xc[:, :2] / Xc[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
 
-    for k in vo.keyframes + vo.extra:
-        T = k.T_cw if not k.extra else vo.rel[k.frame] @ vo.keyframes[vo.kf_of_frame[k.frame]].T_cw
+    for k, T in zip(*vo.rig_frames()):
         X0 = vo.points[k.ids] @ T[:3, :3].T + T[:3, 3]
         uv = project(X0)
         for _ in range(5):  # the row a point is seen in sets its time, which moves it

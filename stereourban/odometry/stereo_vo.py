@@ -433,6 +433,14 @@ class StereoVO:
         self.rel.append(T_cw @ _inv(self.keyframes[-1].T_cw) if not is_kf else np.eye(4))
         return FrameResult(True, tracked=len(ids), inliers=n_in, reproj_px=reproj, keyframe=is_kf)
 
+    def rig_frames(self) -> tuple[list[_Keyframe], np.ndarray]:
+        """The frames the rig's self-calibration sees, in time order: the keyframes and the frames
+        between them it observes, and their world-to-camera poses (F, 4, 4; an observed frame's
+        through its keyframe)."""
+        frames = sorted(self.keyframes + self.extra, key=lambda k: k.frame)
+        base = [self.keyframes[self.kf_of_frame[k.frame]].T_cw for k in frames]
+        return frames, np.stack([k.T_cw if not k.extra else self.rel[k.frame] @ b for k, b in zip(frames, base)])
+
     def self_calibrate(self, **settings) -> RigFit:
         """The rig's self-calibration over every keyframe of the segment so far and the frames
         between them it observes (``rig_observe_s``; odometry/rig.py), with its own stereo matches
@@ -441,9 +449,7 @@ class StereoVO:
         relative to theirs, their motion scaled as the centres were. With a rolling-shutter model,
         a refined fit is run again with half the readout, and the scale's change joins its stated
         uncertainty (``add_readout_error``)."""
-        frames = sorted(self.keyframes + self.extra, key=lambda k: k.frame)
-        poses = np.stack([k.T_cw if not k.extra else self.rel[k.frame] @ self.keyframes[self.kf_of_frame[k.frame]].T_cw
-                          for k in frames])
+        frames, poses = self.rig_frames()
         ids, of, op, ul, ur, hr, motion = self._observations(frames, window=self.s.rig_stereo_window)
         optional = np.array([k.extra for k in frames])
         cw = self.s.rig_check_window
