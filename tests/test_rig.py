@@ -187,3 +187,41 @@ def test_a_bias_of_the_fits_stereo_matcher_that_a_second_window_does_not_share_i
     # the same matches as the check: nothing to add
     same = self_calibrate(K, B, T, X, of, op, ul, lean, hr, check=(lean, hr), min_disparity_px=0.0)
     assert same.matcher_scale_pct == 0.0 and same.scale_sigma_pct == noise_only.scale_sigma_pct
+
+
+def test_tracks_that_slide_along_their_surface_are_left_out_by_their_errors_together():
+    # A track that slides (a tenth of the points here, 0.2-0.5 px a keyframe in any direction, its
+    # right match with it) keeps every error under the 3 px cut, and the slides pull the yaw: on
+    # the 48 s selfcal beds they are half of the worst walk's yaw error. The chi-square test on
+    # each point's errors together leaves them out, and on clean tracks it leaves out nothing.
+    rng = np.random.default_rng(201)
+    true_w = np.radians([0.0, 0.003, 0.0])
+    T, X, of, op, ul, ur, hr = _walk(rng, true_w, track=12)
+    first = np.full(len(X), len(T))
+    np.minimum.at(first, op, of)
+    slides = rng.random(len(X)) < 0.1
+    way = rng.normal(size=(len(X), 2))
+    way *= (rng.uniform(0.2, 0.5, len(X)) * slides / np.linalg.norm(way, axis=1))[:, None]
+    shift = (of - first[op])[:, None] * way[op]
+    off = self_calibrate(K, B, T, X, of, op, ul + shift, ur + shift, hr, min_disparity_px=0.0, point_reject=0.0)
+    on = self_calibrate(K, B, T, X, of, op, ul + shift, ur + shift, hr, min_disparity_px=0.0, point_reject=1e-3)
+    assert off.status == on.status == "refined", (off.why, on.why)
+    err_off, err_on = (abs(np.degrees(f.rotvec[1] - true_w[1])) for f in (off, on))
+    assert err_off > 2.5 * off.sigma_deg[1] and err_on < err_off / 2, (err_off, err_on, off.sigma_deg[1])
+    assert abs(_scale_vs(on.poses_cw, T)) < abs(_scale_vs(off.poses_cw, T)) / 2
+    # what it leaves out is the slides (most of their observations, hardly any other)
+    slid_obs = int(slides[op].sum() + (slides[op] & hr).sum())
+    assert 0.85 * slid_obs < off.observations - on.observations < 1.05 * slid_obs, (off.observations - on.observations, slid_obs)
+    clean = self_calibrate(K, B, T, X, of, op, ul, ur, hr, min_disparity_px=0.0, point_reject=1e-3)
+    clean_off = self_calibrate(K, B, T, X, of, op, ul, ur, hr, min_disparity_px=0.0, point_reject=0.0)
+    assert clean_off.observations - clean.observations < 0.005 * clean_off.observations
+
+
+def test_the_stages_rig_settings_are_the_fits_own_defaults():
+    # a library user calling self_calibrate gets what the pipeline runs (no two defaults that disagree)
+    import inspect
+
+    from stereourban.stages.odometry import OdometryConfig, rig_settings
+
+    params = inspect.signature(self_calibrate).parameters
+    assert {k: params[k].default for k in rig_settings(OdometryConfig())} == rig_settings(OdometryConfig())

@@ -111,8 +111,8 @@ def self_calibrate(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points:
                    prior_mean: np.ndarray | None = None, sigma_inflation: float = 1.0, refined_ratio: float = 0.5,
                    max_points: int = 40000, min_disparity_px: float = 3.0, min_path_m: float = 2.0,
                    min_keyframe_obs: int = 10, min_optional_obs: int = 40, max_scale_sigma_pct: float = 2.0,
-                   huber_px: float = 1.0, reject_px: float = 3.0, rounds: int = 2, iterations: int = 20,
-                   tol_rad: float = 2e-7, tol_scale: float = 1e-5) -> RigFit:
+                   huber_px: float = 1.0, reject_px: float = 3.0, point_reject: float = 1e-3, rounds: int = 2,
+                   iterations: int = 20, tol_rad: float = 2e-7, tol_scale: float = 1e-5) -> RigFit:
     """Adjust a segment's keyframes (world-to-camera (F, 4, 4), the first fixed), its points and
     the right lens's rotation together; observations as ``ba.bundle_adjust`` takes them.
     ``prior_mean``: the rotation's prior (rad, default none: the rectify fit), ``prior_deg`` its
@@ -121,7 +121,11 @@ def self_calibrate(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points:
     ``min_keyframe_obs``: the fewest observations a keyframe needs in the fit, else nothing holds
     the segment's chain there (a streamed walk's keyframes after a blur keep a handful);
     ``max_scale_sigma_pct``: a fit whose scale is less sure than this is kept (the tracks break:
-    the prior's 0.01 degrees alone is about 1.3 %);
+    the prior's 0.01 degrees alone is about 1.3 %); ``point_reject``: after a round, a point
+    leaves the fit when its squared errors together (each clipped at ``reject_px``) are less
+    likely than this under the residuals' noise (chi-square, two degrees of freedom an
+    observation less the point's three; 0: off), as any with one error over ``reject_px`` does: a
+    track that slid along its surface keeps every error small and moves the yaw;
     ``optional`` (F,) bool: frames that are left out (their poses returned as given) when they
     keep fewer than ``min_optional_obs`` (frames between keyframes: with few observations their
     pose floats, and so the stated scale, which is that of every frame's centre);
@@ -148,8 +152,8 @@ def self_calibrate(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points:
         fit = _self_calibrate(K, baseline, poses_cw[used], np.asarray(points, float), remap[obs_frame[keep_obs]],
                               obs_point[keep_obs], uv_left[keep_obs], uv_right[keep_obs], has_right[keep_obs], mo, ck,
                               prior_deg, prior_mean, sigma_inflation, refined_ratio, max_points, min_disparity_px,
-                              min_path_m, min_keyframe_obs, max_scale_sigma_pct, huber_px, reject_px, rounds,
-                              iterations, tol_rad, tol_scale)
+                              min_path_m, min_keyframe_obs, max_scale_sigma_pct, huber_px, reject_px, point_reject,
+                              rounds, iterations, tol_rad, tol_scale)
     if not used.all():
         full = poses_cw.copy()
         full[used] = fit.poses_cw
@@ -195,8 +199,8 @@ def _select(n_points, obs_frame, obs_point, uv_left, uv_right, has_right, min_di
 
 def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left, uv_right, has_right, motion,
                     check, prior_deg, prior_mean, sigma_inflation, refined_ratio, max_points, min_disparity_px, min_path_m,
-                    min_keyframe_obs, max_scale_sigma_pct, huber_px, reject_px, rounds, iterations, tol_rad,
-                    tol_scale) -> RigFit:
+                    min_keyframe_obs, max_scale_sigma_pct, huber_px, reject_px, point_reject, rounds, iterations,
+                    tol_rad, tol_scale) -> RigFit:
     F = len(poses_cw)
     prior_rad = np.radians(prior_deg)
     w0 = np.zeros(3) if prior_mean is None else np.asarray(prior_mean, float)
@@ -279,6 +283,12 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
             else:
                 lam *= 4
         bad = np.bincount(prob.p, err > reject_px, P) > 0
+        if point_reject > 0:  # a point whose squared errors, all together, the noise does not explain
+            from scipy.stats import chi2
+
+            var = _pixel_variance(err, active, huber_px, unknowns)
+            dof = np.maximum(2.0 * np.bincount(prob.p, active, P) - 3.0, 1.0)
+            bad |= np.bincount(prob.p, active * np.minimum(err, reject_px) ** 2, P) / var > chi2.isf(point_reject, dof)
         if not (active & bad[prob.p]).any():
             break
         active &= ~bad[prob.p]

@@ -78,6 +78,11 @@ class OdometryConfig(VOSettings):
     # points created with a smaller disparity stay out (the VO's own cut biases disparities near it)
     rig_min_disparity_px: float = setting(3.0, above=0)
     rig_min_path_m: float = setting(2.0, at_least=0)  # a segment that walked less keeps the rectify fit
+    # a point leaves the fit when its squared errors together are less likely than this under the
+    # residuals' noise (a chi-square test; 0: off): a track that slid along its surface keeps each
+    # error under the 3 px cut and pulls the yaw (on the 48 s selfcal beds, half of the worst yaw
+    # error; benchmarks/README.md, "Tracks that slide")
+    rig_point_reject: float = setting(1e-3, at_least=0, at_most=0.5)
     colmap: ColmapSettings = field(default_factory=ColmapSettings)
 
 
@@ -85,7 +90,8 @@ def rig_settings(cfg: OdometryConfig) -> dict:
     """``StereoVO.self_calibrate``'s arguments from the stage's settings."""
     return dict(prior_deg=cfg.rig_prior_deg, refined_ratio=cfg.rig_refined_ratio,
                 sigma_inflation=cfg.rig_sigma_inflation, max_points=cfg.rig_max_points,
-                min_disparity_px=cfg.rig_min_disparity_px, min_path_m=cfg.rig_min_path_m)
+                min_disparity_px=cfg.rig_min_disparity_px, min_path_m=cfg.rig_min_path_m,
+                point_reject=cfg.rig_point_reject)
 
 
 def _in_span(spans: list[list[float]]):
