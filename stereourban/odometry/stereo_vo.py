@@ -22,6 +22,7 @@ import numpy as np
 from ..config import setting
 from ..geometry.poses import invert_pose as _inv
 from ..video.image import match_brightness, sharpness, track_lk as _lk
+from .anchor import Anchors
 from .ba import bundle_adjust, motion_at, refine_pose
 from .rolling_shutter import equirect_row_time, exp_twist, log_twist
 from .rig import RigFit, self_calibrate
@@ -81,6 +82,10 @@ class VOSettings:
     # a left view whose sharpness (variance of the Laplacian) falls below this share of the recent
     # frames' median is too blurred to track: skipped, with the reason in the quality CSV (0: never)
     blur_reject_ratio: float = setting(0.35, at_least=0, at_most=0.95)
+    # each track held to the patch of the frame that created it through an affine warp
+    # (odometry/anchor.py): chained frame-to-frame LK slides along the surface as the patch grows,
+    # and the rig's self-calibration reads a slide as a yaw. About 4 ms a frame it refines, at 800 tracks
+    track_anchor: bool = True
 
 
 @dataclass
@@ -129,6 +134,7 @@ class StereoVO:
         self.points = np.zeros((0, 3))  # landmarks, world frame
         self.track_ids = np.zeros(0, int)
         self.track_uv = np.zeros((0, 2), np.float32)
+        self.anchors = Anchors.empty()  # the tracks' first patches, row for row (track_anchor)
         self.keyframes: list[_Keyframe] = []
         self.extra: list[_Keyframe] = []  # frames between keyframes for the self-calibration (T_cw unused: self.rel)
         # (OdometryConfig's switch; a bare VOSettings has none and records them)
@@ -227,6 +233,8 @@ class StereoVO:
             self.points = np.vstack([self.points, Xw])
             self.track_ids = np.concatenate([self.track_ids, ids])
             self.track_uv = np.vstack([self.track_uv, new_uv]).astype(np.float32)
+            if self.s.track_anchor:
+                self.anchors = self.anchors.join(Anchors.of(left, new_uv))
             uv_r = np.vstack([uv_r, nr])
             ok_r = np.concatenate([ok_r, np.ones(len(ids), bool)])
         uv_l = self.track_uv.astype(float).copy()
@@ -308,6 +316,8 @@ class StereoVO:
         if len(bad):  # observations the adjustment could not explain (movers): drop those landmarks' tracks
             keep = ~np.isin(self.track_ids, ids[bad])
             self.track_ids, self.track_uv = self.track_ids[keep], self.track_uv[keep]
+            if self.s.track_anchor:
+                self.anchors = self.anchors.take(keep)
 
     # ------------------------------------------------------------------ per frame
     def _blurred(self, left: np.ndarray) -> str:
@@ -384,7 +394,17 @@ class StereoVO:
         t_prev = self.history[-1][0]
         guess = exp_twist(self.twist, t - t_prev) @ self.last_T_cw  # constant velocity
         uv, ok = _lk(prev, left, self.track_uv, guess=self._predict(guess), levels=LEVELS_TRACK, win=self.s.lk_window)
-        ids, uv = self.track_ids[ok], uv[ok]
+        okidx = np.flatnonzero(ok)
+        ids, uv = self.track_ids[okidx], uv[okidx]
+        # each track where its first patch is (the chained LK gives the start), on the frames the
+        # adjustments see: a keyframe by count, or a frame the self-calibration observes (every
+        # frame of rectify's 10 Hz clips; a third of them at 30 Hz). A keyframe by its tracks or
+        # its motion, known only after the pose, is refined then (below)
+        since = frame - self.keyframes[-1].frame
+        seen = since >= self.s.keyframe_every or (self.observe and t - self.seen_t >= self.s.rig_observe_s - 1e-6)
+        anchors = None
+        if self.s.track_anchor and seen:
+            uv, anchors, _ = self.anchors.take(okidx).refine(left, uv)
         if len(ids) < self.s.min_inliers:
             return FrameResult(False, f"tracking lost: {len(ids)} features tracked", tracked=len(ids))
         rvec, _ = cv2.Rodrigues(guess[:3, :3])
@@ -412,12 +432,15 @@ class StereoVO:
         self.history = (self.history + [(t, T_cw)])[-3:]
         self._step_twist()
         self.track_ids, self.track_uv = ids[inl], uv[inl].astype(np.float32)
+        if self.s.track_anchor:
+            self.anchors = anchors.take(inl) if anchors is not None else self.anchors.take(okidx[inl])
         self.prev_left = left
         kf = self.keyframes[-1]
-        since = frame - kf.frame
         moved = float(np.linalg.norm(_inv(T_cw)[:3, 3] - _inv(kf.T_cw)[:3, 3]))  # camera centres, metres
         is_kf = (since >= self.s.keyframe_every or len(self.track_ids) < self.s.keyframe_min_tracked
                  or moved > self.s.keyframe_max_translation_m)
+        if self.s.track_anchor and is_kf and anchors is None:
+            self.track_uv, self.anchors, _ = self.anchors.refine(left, self.track_uv)
         observed = not is_kf and self.observe and t - self.seen_t >= self.s.rig_observe_s - 1e-6
         if observed:
             self._add_extra(frame, T_cw, left, right)
