@@ -84,7 +84,7 @@ class VOSettings:
     blur_reject_ratio: float = setting(0.35, at_least=0, at_most=0.95)
     # each track held to the patch of the frame that created it through an affine warp
     # (odometry/anchor.py): chained frame-to-frame LK slides along the surface as the patch grows,
-    # and the rig's self-calibration reads a slide as a yaw. About 4 ms a frame it refines, at 800 tracks
+    # and the rig's self-calibration reads a slide as a yaw. 6-8 ms a frame it refines, at 800 tracks
     track_anchor: bool = True
 
 
