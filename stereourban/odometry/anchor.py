@@ -1,6 +1,7 @@
 """Tracks held to their first view: each tracked point's patch from the frame that created it,
-matched into every later frame through an affine warp (inverse-compositional Lucas-Kanade,
-batched over the tracks).
+matched into the later frames the adjustments see (the VO's keyframes and the frames the rig's
+self-calibration observes) through an affine warp (inverse-compositional Lucas-Kanade, batched
+over the tracks).
 
 Why: frame-to-frame LK finds the shift that best moves the last frame's window onto this one.
 Walking forward, the window grows a few percent a frame and leans where the texture is, so the
