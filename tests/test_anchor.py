@@ -31,7 +31,7 @@ def walk():
     return frames, p0, frame
 
 
-def _follow(frames, p0, anchored: bool, gains=None):
+def _follow(frames, p0, anchored: bool):
     """Each frame's positions: chained LK (from the zoom's prediction), then (``anchored``) the warp
     to the first patch. Returns the last positions and how many held to their first patch."""
     uv, anchors, held = p0.astype(np.float32), Anchors.of(frames[0], p0), len(p0)

@@ -107,7 +107,7 @@ class Anchors:
             return uv, self, 0
         f = np.asarray(img, np.float32)
         u0 = np.asarray(uv, np.float32)
-        A, u = self.warp.copy(), u0.copy()
+        A, u = self.warp, u0  # (each step makes new arrays: nothing here is written in place)
         Tm, sdw, hinv = self.patch, self.descent, self.hinv
         Tn = np.sqrt((Tm * Tm) @ _W) + 1e-6
         for step in range(ITERATIONS + 1):

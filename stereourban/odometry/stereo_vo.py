@@ -400,10 +400,10 @@ class StereoVO:
         # adjustments see: a keyframe by count, or a frame the self-calibration observes (every
         # frame of rectify's 10 Hz clips; a third of them at 30 Hz). A keyframe by its tracks or
         # its motion, known only after the pose, is refined then (below)
-        since = frame - self.keyframes[-1].frame
-        seen = since >= self.s.keyframe_every or (self.observe and t - self.seen_t >= self.s.rig_observe_s - 1e-6)
+        by_count = frame - self.keyframes[-1].frame >= self.s.keyframe_every  # a keyframe whatever the pose
+        due = self.observe and t - self.seen_t >= self.s.rig_observe_s - 1e-6  # the self-calibration's turn
         anchors = None
-        if self.s.track_anchor and seen:
+        if self.s.track_anchor and (by_count or due):
             uv, anchors, _ = self.anchors.take(okidx).refine(left, uv)
         if len(ids) < self.s.min_inliers:
             return FrameResult(False, f"tracking lost: {len(ids)} features tracked", tracked=len(ids))
@@ -437,11 +437,10 @@ class StereoVO:
         self.prev_left = left
         kf = self.keyframes[-1]
         moved = float(np.linalg.norm(_inv(T_cw)[:3, 3] - _inv(kf.T_cw)[:3, 3]))  # camera centres, metres
-        is_kf = (since >= self.s.keyframe_every or len(self.track_ids) < self.s.keyframe_min_tracked
-                 or moved > self.s.keyframe_max_translation_m)
+        is_kf = by_count or len(self.track_ids) < self.s.keyframe_min_tracked or moved > self.s.keyframe_max_translation_m
         if self.s.track_anchor and is_kf and anchors is None:
             self.track_uv, self.anchors, _ = self.anchors.refine(left, self.track_uv)
-        observed = not is_kf and self.observe and t - self.seen_t >= self.s.rig_observe_s - 1e-6
+        observed = not is_kf and due
         if observed:
             self._add_extra(frame, T_cw, left, right)
         if is_kf or observed:
