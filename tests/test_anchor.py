@@ -73,3 +73,19 @@ def test_an_exposure_step_keeps_the_track_and_a_changed_surface_starts_it_again(
     np.testing.assert_allclose(got, uv1, atol=1e-4)
     np.testing.assert_allclose(again.warp, np.broadcast_to(np.eye(2), (len(p0), 2, 2)))
     assert not np.allclose(again.patch, anchors.patch)
+
+
+def test_lk_without_its_backward_pass_gives_the_same_matches_and_checks_none(walk):
+    # (the self-calibration's own stereo matches skip the check: each must agree with the VO's
+    # checked match within a pixel anyway, and the backward pass is half of LK's time)
+    frames, p0, _ = walk
+    guess = FOE + ZOOM * (p0 - FOE)
+    checked, ok = track_lk(frames[0], frames[1], p0, guess=guess, levels=2, win=15)
+    plain, ok_plain = track_lk(frames[0], frames[1], p0, guess=guess, levels=2, win=15, fb_px=None)
+    np.testing.assert_array_equal(plain, checked)
+    assert ok.all() and ok_plain.all()
+    blank = frames[1].copy()
+    blank[:, :300] = 128  # half the tracks lose their texture: only the backward pass refuses them
+    ok_checked = track_lk(frames[0], blank, p0, guess=guess, levels=2, win=15)[1]
+    ok_plain = track_lk(frames[0], blank, p0, guess=guess, levels=2, win=15, fb_px=None)[1]
+    assert ok_checked.sum() < len(p0) * 0.8 and ok_plain.sum() > ok_checked.sum(), (ok_checked.sum(), ok_plain.sum())

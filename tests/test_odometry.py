@@ -388,7 +388,6 @@ def test_exact_rolling_shutter_observations_give_back_the_lens_yaw_and_the_scale
     way back to rectify's fit on the sample walks, and to 0.0012 degrees on this one."""
     from scipy.spatial.transform import Rotation
 
-    from stereourban.odometry.ba import motion_at
     from stereourban.odometry.stereo_vo import StereoVO, VOSettings
     from stereourban.stages.odometry import OdometryConfig, rig_settings
 
@@ -415,7 +414,8 @@ def test_exact_rolling_shutter_observations_give_back_the_lens_yaw_and_the_scale
         X0 = vo.points[k.ids] @ T[:3, :3].T + T[:3, 3]
         uv = project(X0)
         for _ in range(5):  # the row a point is seen in sets its time, which moves it
-            Rd, td = motion_at(k.twist, 0.030 * row_time(uv))
+            k.tau = 0.030 * row_time(uv)
+            Rd, td = vo.rig_motion([k])  # the motion the fit takes
             Xc = (Rd @ X0[:, :, None])[:, :, 0] + td
             uv = project(Xc)
         k.uv_l, k.tau = uv, 0.030 * row_time(uv)

@@ -217,6 +217,83 @@ def test_tracks_that_slide_along_their_surface_are_left_out_by_their_errors_toge
     assert clean_off.observations - clean.observations < 0.005 * clean_off.observations
 
 
+def _bobbing_poses(t):
+    """World-to-camera poses at times t of a walker (1.3 m/s, turning slowly) whose head bobs and
+    pitches with each 1.9 Hz step and sways and yaws with every second one."""
+    t = np.asarray(t, float)
+    step = 2 * np.pi * 1.9 * t
+    yaw, pitch = 0.1 * t + 0.02 * np.sin(step / 2), 0.01 * np.sin(step + 0.8)
+    R = Rotation.from_euler("yx", np.stack([yaw, pitch], 1)).as_matrix()  # camera to world
+    c = np.stack([13.0 * (1 - np.cos(0.1 * t)) + 0.022 * np.sin(step / 2), 0.022 * np.cos(step), 13.0 * np.sin(0.1 * t)], 1)
+    T = np.tile(np.eye(4), (len(t), 1, 1))
+    T[:, :3, :3] = R.transpose(0, 2, 1)
+    T[:, :3, 3] = -np.einsum("nji,nj->ni", R, c)
+    return T
+
+
+def _rolling_walk(rng, readout_s, seconds=8.0, hz=10.0, P=12000):
+    """The bobbing walk's frames at ``hz`` through a rolling shutter: each observation made at
+    its own row's time (the pose there), both eyes reading a row together. Returns the frame
+    times, their (middle-row) poses, the points and the observations with their row times."""
+    ts = np.arange(0, seconds, 1 / hz)
+    T = _bobbing_poses(ts)
+    wc = np.linalg.inv(T)
+    k = rng.integers(0, len(ts), P)  # each point is first seen from frame k: facades 4 m aside, 2-25 m ahead
+    ahead = np.stack([rng.choice([-4.0, 4.0], P) + rng.normal(0, 0.3, P), rng.uniform(-1.6, 3, P), rng.uniform(2, 25, P)], 1)
+    X = wc[k, :3, 3] + np.einsum("nij,nj->ni", wc[k, :3, :3], ahead)
+    last = k + rng.integers(3, 12, P)
+
+    def project(Xc):
+        return Xc[:, :2] / np.maximum(Xc[:, 2:], 1e-3) * K[0, 0] + K[:2, 2]
+
+    of, op, ul, ur, tau = [], [], [], [], []
+    for f in range(len(ts)):
+        uv = project(X @ T[f, :3, :3].T + T[f, :3, 3])
+        idx = np.flatnonzero((np.abs(uv - K[:2, 2]) < K[:2, 2]).all(1) & (k <= f) & (f < last))
+        uv = uv[idx]
+        for _ in range(4):  # the row a point is seen in sets its time, which moves it
+            dt = readout_s * (uv[:, 1] - K[1, 2]) / (2 * K[1, 2])
+            Tt = _bobbing_poses(ts[f] + dt)
+            Xc = np.einsum("nij,nj->ni", Tt[:, :3, :3], X[idx]) + Tt[:, :3, 3]
+            uv = project(Xc)
+        of.append(np.full(len(idx), f))
+        op.append(idx)
+        ul.append(uv)
+        ur.append(project(Xc - [B, 0, 0]))
+        tau.append(dt)
+    return ts, T, X, *map(np.concatenate, (of, op, ul, ur, tau))
+
+
+def test_the_rows_motion_is_read_off_the_trajectory_not_the_neighbours_difference():
+    # At 10 Hz a walker's 1.9 Hz step bob is under-read by a quarter by the central difference of
+    # a frame's two neighbours, and the self-calibration takes the unmodelled share of the rows'
+    # motion for a disparity offset (a yaw). The trajectory's polynomial through four frames
+    # either side, at each row's time, leaves the fit where the exact motions do.
+    from stereourban.odometry.ba import motion_at
+    from stereourban.odometry.rolling_shutter import log_twist, motion_along
+
+    rng = np.random.default_rng(8)
+    ts, T, X, of, op, ul, ur, tau = _rolling_walk(rng, 0.030)
+    ul, ur = ul + rng.normal(0, 0.03, ul.shape), ur + rng.normal(0, 0.03, ur.shape)
+    D = _bobbing_poses(ts[of] + tau) @ np.linalg.inv(T[of])  # each row's true motion
+    along = motion_along(ts, T, of, tau)
+    inner = (of >= 4) & (of < len(ts) - 4)  # (the first and last frames have neighbours on one side only)
+    assert np.abs(along[1][inner] - D[inner, :3, 3]).max() < 5e-5  # m, at rows 15 ms from the middle
+    central = motion_at(np.array([log_twist(T[i + 1] @ np.linalg.inv(T[i - 1]), ts[i + 1] - ts[i - 1])
+                                  for i in np.clip(of, 1, len(ts) - 2)]), tau)
+    assert np.abs(central[1][inner] - D[inner, :3, 3]).max() > 5e-4
+    fits = {}
+    for name, motion in (("exact", (D[:, :3, :3], D[:, :3, 3])), ("along", along), ("central", central)):
+        fits[name] = self_calibrate(K, B, T, X, of, op, ul, ur, np.ones(len(of), bool), motion=motion,
+                                    min_disparity_px=3.0)
+        assert fits[name].status == "refined", fits[name].why
+    yaw = {n: np.degrees(f.rotvec[1]) for n, f in fits.items()}
+    scale = {n: _scale_vs(f.poses_cw, T) for n, f in fits.items()}
+    # measured: 0.00004 degrees and 0.02 % from the exact motions' fit; the central difference 0.0019 and 0.36 %
+    assert abs(yaw["along"] - yaw["exact"]) < 0.0002 and abs(scale["along"] - scale["exact"]) < 0.05, (yaw, scale)
+    assert abs(yaw["central"] - yaw["exact"]) > 0.0008 and abs(scale["central"] - scale["exact"]) > 0.12, (yaw, scale)
+
+
 def test_the_stages_rig_settings_are_the_fits_own_defaults():
     # a library user calling self_calibrate gets what the pipeline runs (no two defaults that disagree)
     import inspect

@@ -24,7 +24,7 @@ from ..geometry.poses import invert_pose as _inv
 from ..video.image import match_brightness, sharpness, track_lk as _lk
 from .anchor import Anchors
 from .ba import bundle_adjust, motion_at, refine_pose
-from .rolling_shutter import equirect_row_time, exp_twist, log_twist
+from .rolling_shutter import equirect_row_time, exp_twist, log_twist, motion_along
 from .rig import RigFit, self_calibrate
 
 # LK pyramid levels above the image where the start is predicted: tracking from the constant-
@@ -141,6 +141,7 @@ class StereoVO:
         self.calibrating = getattr(self.s, "self_calibrate", True)
         self.observe = self.s.rig_observe_s > 0 and self.calibrating
         self.kf_of_frame: list[int] = []  # per frame: its reference keyframe's index
+        self.times: list[float] = []  # per frame: its time (s)
         self.seen_t = -np.inf  # the time of the latest keyframe or observed frame between keyframes
         self.rel: list[np.ndarray] = []  # per frame: T_cw(frame) relative to its keyframe's T_cw
         self.prev_left: np.ndarray | None = None
@@ -148,10 +149,11 @@ class StereoVO:
 
     # ------------------------------------------------------------------ stereo features
     def _stereo(self, left: np.ndarray, right: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None,
-                win: int | None = None):
+                win: int | None = None, checked: bool = True):
         """Right-view matches of left pixels along the row; (uv_r, ok). ``z``: the depths the map
         predicts (tracked points), whose disparity puts LK's start within a pixel or two; ``win``:
-        LK's window (default ``lk_window``)."""
+        LK's window (default ``lk_window``); ``checked``: with LK's forward-backward check (not
+        for matches that must agree with others anyway)."""
         if len(uv) == 0:
             return np.zeros((0, 2)), np.zeros(0, bool)
         win = win or self.s.lk_window
@@ -159,7 +161,7 @@ class StereoVO:
             uv_r, ok = _lk(left, right, uv, win=win)
         else:
             guess = uv - np.stack([self.K[0, 0] * self.B / np.maximum(z, 1e-3), np.zeros(len(uv))], 1)
-            uv_r, ok = _lk(left, right, uv, guess=guess, levels=LEVELS_STEREO, win=win)
+            uv_r, ok = _lk(left, right, uv, guess=guess, levels=LEVELS_STEREO, win=win, fb_px=0.5 if checked else None)
         d = uv[:, 0] - uv_r[:, 0]
         ok &= (np.abs(uv[:, 1] - uv_r[:, 1]) < 0.7) & (d > self.s.min_disparity_px) & (d < 0.5 * left.shape[1])
         return uv_r, ok
@@ -272,8 +274,8 @@ class StereoVO:
         if not wins:
             return
         z = self.points[kf.ids] @ T_cw[2, :3] + T_cw[2, 3]
-        for win in wins:
-            uv_r, ok = self._stereo(left, right, kf.uv_l, z, win=win)
+        for win in wins:  # (no forward-backward check: each must agree with the VO's checked match)
+            uv_r, ok = self._stereo(left, right, kf.uv_l, z, win=win, checked=False)
             agree = ok & kf.has_r & (np.abs(uv_r - kf.uv_r).max(axis=1) <= AGREE_PX)
             kf.matches[win] = (np.where(agree[:, None], uv_r, kf.uv_r), kf.has_r)
 
@@ -294,13 +296,13 @@ class StereoVO:
         got = [k.matches.get(window, (k.uv_r, k.has_r)) for k in kfs]
         return np.concatenate([g[0] for g in got]), np.concatenate([g[1] for g in got])
 
-    def _motion(self, kfs: list[_Keyframe], readout_share: float = 1.0):
-        """Each observation's rolling-shutter motion (``motion_at``) over ``readout_share`` of the
-        readout, in ``_observations``' order; None with a global shutter."""
+    def _motion(self, kfs: list[_Keyframe]):
+        """Each observation's rolling-shutter motion (``motion_at``), in ``_observations``' order,
+        from its frame's twist (what the VO knows so far); None with a global shutter."""
         if self.readout <= 0:
             return None
         return motion_at(np.concatenate([np.broadcast_to(k.twist, (len(k.ids), 6)) for k in kfs]),
-                         readout_share * np.concatenate([k.tau for k in kfs]))
+                         np.concatenate([k.tau for k in kfs]))
 
     def _bundle_adjust(self) -> None:
         kfs = self.keyframes[-self.s.ba_window:]
@@ -381,6 +383,7 @@ class StereoVO:
             if len(self.track_ids) < self.s.min_inliers:
                 return FrameResult(False, f"only {len(self.track_ids)} stereo features at the start")
             self.kf_of_frame.append(0)
+            self.times.append(t)
             self.seen_t = t
             self.rel.append(np.eye(4))
             self.history.append((t, np.eye(4)))
@@ -452,6 +455,7 @@ class StereoVO:
                 self.last_T_cw = self.keyframes[-1].T_cw.copy()
                 self.history[-1] = (t, self.last_T_cw)
         self.kf_of_frame.append(len(self.keyframes) - 1)
+        self.times.append(t)
         self.rel.append(T_cw @ _inv(self.keyframes[-1].T_cw) if not is_kf else np.eye(4))
         return FrameResult(True, tracked=len(ids), inliers=n_in, reproj_px=reproj, keyframe=is_kf)
 
@@ -463,6 +467,17 @@ class StereoVO:
         base = [self.keyframes[self.kf_of_frame[k.frame]].T_cw for k in frames]
         return frames, np.stack([k.T_cw if not k.extra else self.rel[k.frame] @ b for k, b in zip(frames, base)])
 
+    def rig_motion(self, frames: list[_Keyframe], readout_share: float = 1.0):
+        """Each observation's rolling-shutter motion over ``readout_share`` of the readout, in
+        ``_observations``' order, as the self-calibration takes it: read off the whole trajectory
+        at its row's time (``motion_along``), where the VO had only its frame's twist from the
+        two neighbours. None with a global shutter."""
+        if self.readout <= 0:
+            return None
+        every = np.stack([rel @ self.keyframes[k].T_cw for k, rel in zip(self.kf_of_frame, self.rel)])
+        return motion_along(np.array(self.times), every, np.concatenate([np.full(len(k.ids), k.frame) for k in frames]),
+                            readout_share * np.concatenate([k.tau for k in frames]))
+
     def self_calibrate(self, **settings) -> RigFit:
         """The rig's self-calibration over every keyframe of the segment so far and the frames
         between them it observes (``rig_observe_s``; odometry/rig.py), with its own stereo matches
@@ -472,7 +487,8 @@ class StereoVO:
         a refined fit is run again with half the readout, and the scale's change joins its stated
         uncertainty (``add_readout_error``)."""
         frames, poses = self.rig_frames()
-        ids, of, op, ul, ur, hr, motion = self._observations(frames, window=self.s.rig_stereo_window)
+        ids, of, op, ul, ur, hr, _ = self._observations(frames, window=self.s.rig_stereo_window)
+        motion = self.rig_motion(frames)
         optional = np.array([k.extra for k in frames])
         cw = self.s.rig_check_window
         check = self._right(frames, cw) if cw and cw != self.s.rig_stereo_window else None
@@ -480,7 +496,7 @@ class StereoVO:
                              optional=optional, check=check, **settings)
         if fit.status == "refined" and motion is not None:  # what the readout's model leaves unsure
             fit.add_readout_error(self_calibrate(self.K, self.B, poses, self.points[ids], of, op, ul, ur, hr,
-                                                 motion=self._motion(frames, 0.5), optional=optional,
+                                                 motion=self.rig_motion(frames, 0.5), optional=optional,
                                                  **settings))
         if fit.status == "refined":
             for k, T in zip(frames, fit.poses_cw):

@@ -19,10 +19,11 @@ def match_brightness(src: np.ndarray, ref: np.ndarray) -> np.ndarray:
 
 
 def track_lk(a: np.ndarray, b: np.ndarray, pts: np.ndarray, guess: np.ndarray | None = None,
-             fb_px: float = 0.5, levels: int | None = None, win: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+             fb_px: float | None = 0.5, levels: int | None = None, win: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Pyramidal LK of ``pts`` (N, 2) from image a to b with a forward-backward check:
     (positions in b (N, 2), ok (N,)). ``guess``: predicted positions in b; the backward pass then
-    starts from the reverse prediction, so the check stays as strict as without one. ``levels``:
+    starts from the reverse prediction, so the check stays as strict as without one; ``fb_px``
+    None: no backward pass (for matches checked against others: half the cost). ``levels``:
     pyramid levels above the image (default ``LK``'s 3); a good guess needs fewer, and each
     level costs about a sixth of the time; ``win``: the window's side (default 21)."""
     kw = dict(LK, maxLevel=LK["maxLevel"] if levels is None else levels)
@@ -32,9 +33,13 @@ def track_lk(a: np.ndarray, b: np.ndarray, pts: np.ndarray, guess: np.ndarray | 
     if guess is not None:
         g = guess.reshape(-1, 1, 2).astype(np.float32)
         nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p, g.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **kw)
+        if fb_px is None:
+            return nxt.reshape(-1, 2), st.ravel() == 1
         back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, nxt - (g - p), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **kw)
     else:
         nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p, None, **kw)
+        if fb_px is None:
+            return nxt.reshape(-1, 2), st.ravel() == 1
         back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, None, **kw)
     ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - p).reshape(-1, 2), axis=1) < fb_px)
     return nxt.reshape(-1, 2), ok
