@@ -149,19 +149,19 @@ class StereoVO:
 
     # ------------------------------------------------------------------ stereo features
     def _stereo(self, left: np.ndarray, right: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None,
-                win: int | None = None, checked: bool = True):
+                win: int | None = None, fb_px: float | None = 0.5):
         """Right-view matches of left pixels along the row; (uv_r, ok). ``z``: the depths the map
         predicts (tracked points), whose disparity puts LK's start within a pixel or two; ``win``:
-        LK's window (default ``lk_window``); ``checked``: with LK's forward-backward check (not
-        for matches that must agree with others anyway)."""
+        LK's window (default ``lk_window``); ``fb_px``: LK's forward-backward check (``track_lk``;
+        None: none, for matches that must agree with others anyway)."""
         if len(uv) == 0:
             return np.zeros((0, 2)), np.zeros(0, bool)
         win = win or self.s.lk_window
         if z is None:
-            uv_r, ok = _lk(left, right, uv, win=win)
+            uv_r, ok = _lk(left, right, uv, win=win, fb_px=fb_px)
         else:
             guess = uv - np.stack([self.K[0, 0] * self.B / np.maximum(z, 1e-3), np.zeros(len(uv))], 1)
-            uv_r, ok = _lk(left, right, uv, guess=guess, levels=LEVELS_STEREO, win=win, fb_px=0.5 if checked else None)
+            uv_r, ok = _lk(left, right, uv, guess=guess, levels=LEVELS_STEREO, win=win, fb_px=fb_px)
         d = uv[:, 0] - uv_r[:, 0]
         ok &= (np.abs(uv[:, 1] - uv_r[:, 1]) < 0.7) & (d > self.s.min_disparity_px) & (d < 0.5 * left.shape[1])
         return uv_r, ok
@@ -275,7 +275,7 @@ class StereoVO:
             return
         z = self.points[kf.ids] @ T_cw[2, :3] + T_cw[2, 3]
         for win in wins:  # (no forward-backward check: each must agree with the VO's checked match)
-            uv_r, ok = self._stereo(left, right, kf.uv_l, z, win=win, checked=False)
+            uv_r, ok = self._stereo(left, right, kf.uv_l, z, win=win, fb_px=None)
             agree = ok & kf.has_r & (np.abs(uv_r - kf.uv_r).max(axis=1) <= AGREE_PX)
             kf.matches[win] = (np.where(agree[:, None], uv_r, kf.uv_r), kf.has_r)
 
@@ -474,8 +474,7 @@ class StereoVO:
         two neighbours. None with a global shutter."""
         if self.readout <= 0:
             return None
-        every = np.stack([rel @ self.keyframes[k].T_cw for k, rel in zip(self.kf_of_frame, self.rel)])
-        return motion_along(np.array(self.times), every, np.concatenate([np.full(len(k.ids), k.frame) for k in frames]),
+        return motion_along(np.array(self.times), self._frame_poses_cw(), np.concatenate([np.full(len(k.ids), k.frame) for k in frames]),
                             readout_share * np.concatenate([k.tau for k in frames]))
 
     def self_calibrate(self, **settings) -> RigFit:
@@ -511,9 +510,10 @@ class StereoVO:
                     self.rel[k.frame] = T @ _inv(self.keyframes[self.kf_of_frame[k.frame]].T_cw)
         return fit
 
+    def _frame_poses_cw(self) -> np.ndarray:
+        """World-to-camera pose of every processed frame (after the adjustments so far), (N, 4, 4)."""
+        return np.array([rel @ self.keyframes[k].T_cw for k, rel in zip(self.kf_of_frame, self.rel)]).reshape(-1, 4, 4)
+
     def poses_wc(self) -> np.ndarray:
         """Camera-to-world pose of every processed frame (after the adjustments so far)."""
-        out = []
-        for k, rel in zip(self.kf_of_frame, self.rel):
-            out.append(_inv(rel @ self.keyframes[k].T_cw))
-        return np.array(out).reshape(-1, 4, 4)
+        return np.array([_inv(T) for T in self._frame_poses_cw()]).reshape(-1, 4, 4)

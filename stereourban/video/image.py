@@ -30,17 +30,12 @@ def track_lk(a: np.ndarray, b: np.ndarray, pts: np.ndarray, guess: np.ndarray | 
     if win is not None:
         kw["winSize"] = (win, win)
     p = pts.reshape(-1, 1, 2).astype(np.float32)
-    if guess is not None:
-        g = guess.reshape(-1, 1, 2).astype(np.float32)
-        nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p, g.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **kw)
-        if fb_px is None:
-            return nxt.reshape(-1, 2), st.ravel() == 1
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, nxt - (g - p), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **kw)
-    else:
-        nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p, None, **kw)
-        if fb_px is None:
-            return nxt.reshape(-1, 2), st.ravel() == 1
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, None, **kw)
+    g = None if guess is None else guess.reshape(-1, 1, 2).astype(np.float32)
+    flags = 0 if g is None else cv2.OPTFLOW_USE_INITIAL_FLOW
+    nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p, None if g is None else g.copy(), flags=flags, **kw)
+    if fb_px is None:
+        return nxt.reshape(-1, 2), st.ravel() == 1
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, None if g is None else nxt - (g - p), flags=flags, **kw)
     ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - p).reshape(-1, 2), axis=1) < fb_px)
     return nxt.reshape(-1, 2), ok
 
