@@ -580,3 +580,50 @@ def test_a_stereo_match_beside_a_nearer_surface_is_not_pulled_toward_it():
     assert abs(far_from_edges) < 0.05 and abs(median_error(vos, 250.5) - far_from_edges) < 0.03
     assert abs(median_error(own, 164.5) - far_from_edges) < 0.03
     assert median_error(vos, 164.5) > 0.2
+
+
+def _plane_pair(shift: int, texture_px: float, seed: int = 0, H: int = 120, W: int = 320, S: int = 8):
+    """A rectified pair of one textured plane at shift / S px of disparity, each view the pixel-area
+    mean (S x S) of the texture drawn at 1/S px; ``texture_px``: its blur at the views' scale (0.3:
+    detail up to the pixel's Nyquist, as one-ray renders alias; 0.5-1: a lens's softness)."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    t = cv2.GaussianBlur(rng.uniform(0, 1, (H * S, (W + 64) * S)).astype(np.float32), (0, 0), texture_px * S)
+    t = (t - t.mean()) / t.std() * 30 + 120
+    view = lambda s: cv2.resize(t[:, 32 * S + s:32 * S + s + W * S], (W, H), interpolation=cv2.INTER_AREA)
+    return [np.clip(v + rng.normal(0, 1.0, v.shape), 0, 255).astype(np.uint8) for v in (view(0), view(shift))]
+
+
+def test_the_fits_own_stereo_matches_do_not_lean_with_their_sub_pixel_phase():
+    # LK interpolates its window bilinearly, which smooths it by an amount that depends on where
+    # the window falls between pixels: a match leans by 0.02-0.04 px with its disparity's fraction
+    # of a pixel. The fit's own matches (odometry.rig_stereo_upsample) are made on the views
+    # upsampled twice, where the lean falls to a quarter or less on a texture as soft as a lens
+    # makes it. (Detail up to the pixel's Nyquist, as one-ray renders alias, no upsampling places
+    # right: there it leans as much the other way; docs/stages/odometry.md.)
+    from types import SimpleNamespace
+
+    from stereourban.odometry.stereo_vo import StereoVO, VOSettings
+
+    K = np.array([[300.0, 0, 160], [0, 300, 60], [0, 0, 1]])
+    xs, ys = np.meshgrid(np.arange(40, 290, 10), np.arange(12, 110, 8))
+    uv = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+
+    def leans(upsample: int, texture_px: float) -> np.ndarray:
+        vo = StereoVO(K, 0.063, VOSettings(rig_stereo_upsample=upsample))
+        out = []
+        for k in range(1, 8):  # disparities 2 + k/8 px
+            left, right = _plane_pair(16 + k, texture_px)
+            d = (16 + k) / 8
+            kf = SimpleNamespace(ids=np.arange(len(uv)), uv_l=uv, uv_r=uv - [round(4 * d) / 4, 0],  # the VO's match
+                                 has_r=np.ones(len(uv), bool), matches={})
+            vo.points = np.c_[np.zeros((len(uv), 2)), np.full(len(uv), 300 * 0.063 / d)]  # the map's depths
+            vo._fit_matches(kf, np.eye(4), left, right)
+            ur, _ = kf.matches[vo.s.rig_stereo_window]
+            out.append(np.median(uv[:, 0] - ur[:, 0] - d))
+        return np.abs(out)
+
+    soft, softer = leans(1, 0.5), leans(1, 1.0)
+    assert soft.max() > 0.03 and softer.max() > 0.015
+    assert leans(2, 0.5).max() < 0.35 * soft.max() and leans(2, 1.0).max() < 0.005

@@ -70,6 +70,13 @@ class VOSettings:
     # pixel) the yaw's error is 0.0017 degrees on average with the VO's 15 px matches, 0.0007
     # with 9 px ones (the sample's one-ray renders alias, and there 9 px is the worse)
     rig_stereo_window: int = setting(9, at_least=5, at_most=41)
+    # those matches are made on both views upsampled twice (pyrUp; a window of 2 w + 1 there): LK
+    # interpolates its window bilinearly, which leans a match by 0.02-0.04 px with where it falls
+    # between pixels (more than 0.001 degrees of yaw); twice upsampled, a quarter of that or less
+    # on views as soft as a lens makes them (one-ray renders, which alias, lean as much the other
+    # way). On the benchmark's clean 12 s walks the worst scale error went from 0.155 to 0.114 %.
+    # 1: at the views' size
+    rig_stereo_upsample: int = setting(2, at_least=1, at_most=2)
     # a second stereo window (default the VO's own matches): the fit's solution re-weighed with
     # its matches of the same observations (one linear step), and how far the scale moves joins
     # the stated uncertainty (odometry/rig.py): which window leans less is not known for a clip,
@@ -264,18 +271,35 @@ class StereoVO:
         wins = [self.s.rig_stereo_window] + ([self.s.rig_check_window] if self.s.rig_check_window else [])
         return [w for w in dict.fromkeys(wins) if w != self.s.lk_window]
 
+    def _stereo_up(self, big: tuple[np.ndarray, np.ndarray], kf: _Keyframe, win: int) -> tuple[np.ndarray, np.ndarray]:
+        """The right matches of ``kf``'s left pixels that the VO matched, made on the views
+        upsampled twice (``big``: pyrUp's, where the view's pixel x is at 2 x) with a window of
+        2 ``win`` + 1 from the VO's match; (uv_r (N, 2), ok (N,)), the VO's match where none."""
+        uv_r, ok = kf.uv_r.astype(np.float64).copy(), np.zeros(len(kf.uv_r), bool)
+        m = np.flatnonzero(kf.has_r)
+        if len(m) == 0:
+            return uv_r, ok
+        got, ok_m = _lk(*big, 2.0 * kf.uv_l[m], guess=2.0 * kf.uv_r[m], levels=0, win=2 * win + 1, fb_px=None)
+        uv_r[m] = got / 2.0
+        ok[m] = ok_m & (np.abs(kf.uv_l[m, 1] - uv_r[m, 1]) < 0.7) & (kf.uv_l[m, 0] - uv_r[m, 0] > self.s.min_disparity_px)
+        return uv_r, ok
+
     def _fit_matches(self, kf: _Keyframe, T_cw: np.ndarray, left: np.ndarray, right: np.ndarray) -> None:
         """The self-calibration's own right matches of a keyframe's (or observed frame's) points,
-        with each of its windows (``_fit_windows``), from the disparity the map predicts: where
-        one is missing or more than ``AGREE_PX`` from the VO's match, the VO's serves (a gap that
+        with each of its windows (``_fit_windows``): on the views upsampled twice from the VO's
+        match (``rig_stereo_upsample``), else from the disparity the map predicts. Where one is
+        missing or more than ``AGREE_PX`` from the VO's match, the VO's serves (a gap that
         large is a mismatch of one of the two, not a window's lean, and a fit on every small
         window's match took the sample's noisier one-ray renders 0.5 % off)."""
         wins = self._fit_windows()
         if not wins:
             return
-        z = self.points[kf.ids] @ T_cw[2, :3] + T_cw[2, 3]
+        up = self.s.rig_stereo_upsample > 1
+        # twice upsampled, each match starts from the VO's (within a pixel: no pyramid needed)
+        big = (cv2.pyrUp(left), cv2.pyrUp(right)) if up else None
+        z = None if up else self.points[kf.ids] @ T_cw[2, :3] + T_cw[2, 3]
         for win in wins:  # (no forward-backward check: each must agree with the VO's checked match)
-            uv_r, ok = self._stereo(left, right, kf.uv_l, z, win=win, fb_px=None)
+            uv_r, ok = self._stereo_up(big, kf, win) if up else self._stereo(left, right, kf.uv_l, z, win=win, fb_px=None)
             agree = ok & kf.has_r & (np.abs(uv_r - kf.uv_r).max(axis=1) <= AGREE_PX)
             kf.matches[win] = (np.where(agree[:, None], uv_r, kf.uv_r), kf.has_r)
 
