@@ -83,7 +83,7 @@ def attribute(walk: str, condition: str) -> dict:
     from benchmarks.nuisances import track
     from stereourban.clips import RectifiedClip
     from stereourban.geometry.camera import Pinhole
-    from stereourban.odometry.rig import _select, self_calibrate
+    from stereourban.odometry.rig import select_observations, self_calibrate
     from stereourban.odometry.stereo_vo import StereoVO
     from stereourban.stages.odometry import OdometryConfig, camera_of, rig_settings
     from stereourban.synth.render import Renderer
@@ -107,7 +107,7 @@ def attribute(walk: str, condition: str) -> dict:
     vo_s = time.perf_counter() - t0
     # the fit's inputs, as StereoVO.self_calibrate builds them (a global shutter: no motion)
     kfs, poses = vo.rig_frames()
-    ids, of, op, ul, ur, hr, _ = vo._observations(kfs, window=vo.s.rig_stereo_window)
+    ids, of, op, ul, ur, hr, _ = vo.observations(kfs, window=vo.s.rig_stereo_window)
     optional = np.array([k.extra for k in kfs])
     settings = rig_settings(ocfg)
     truth = np.radians(selfcal.true_residual_deg(clip_dir, gt))
@@ -142,9 +142,9 @@ def attribute(walk: str, condition: str) -> dict:
     ur_exact = right_of(ul, np.where(known, z, 1.0))
     err = ur[:, 0] - ur_exact[:, 0]
     stereo = known & hr & (np.abs(err) < 1.0)
-    # each point's true path from its first observation (_select's first frames; its take and
+    # each point's true path from its first observation (select_observations' first frames; its take and
     # right-match masks are the observations the fit uses)
-    first, _, _, fit_takes, fit_right = _select(len(ids), of, op, ul, ur, hr, settings["min_disparity_px"],
+    first, _, _, fit_takes, fit_right = select_observations(len(ids), of, op, ul, ur, hr, settings["min_disparity_px"],
                                                 settings["max_points"])
     is_first = of == first[op]
     Xw = np.full((len(ids), 3), np.nan)

@@ -141,7 +141,7 @@ def self_calibrate(K: np.ndarray, baseline: float, poses_cw: np.ndarray, points:
         poses_cw = np.asarray(poses_cw, float)
         used = np.ones(len(poses_cw), bool)
         if optional is not None:
-            take = _select(len(points), obs_frame, obs_point, uv_left, uv_right, has_right, min_disparity_px,
+            take = select_observations(len(points), obs_frame, obs_point, uv_left, uv_right, has_right, min_disparity_px,
                            max_points)[3]
             few = np.bincount(obs_frame[take], minlength=len(used)) < max(min_keyframe_obs, min_optional_obs)
             used &= ~(np.asarray(optional, bool) & few)
@@ -172,7 +172,7 @@ def _kept(why, poses_cw, points, prior_rad, prior_mean, F, P=0, n=0, reproj=floa
                   poses_cw, points, F, P, n, reproj)
 
 
-def _select(n_points, obs_frame, obs_point, uv_left, uv_right, has_right, min_disparity_px, max_points):
+def select_observations(n_points, obs_frame, obs_point, uv_left, uv_right, has_right, min_disparity_px, max_points):
     """The observations the fit takes: (each point's first frame, the points taken, their new ids
     (-1: out), the observations taken, which of them have a right match that counts)."""
     first = np.full(n_points, np.iinfo(np.int64).max)  # each point's first keyframe
@@ -216,7 +216,7 @@ def _self_calibrate(K, baseline, poses_cw, points, obs_frame, obs_point, uv_left
     # beds). So the fit takes only points created at ``min_disparity_px`` or more here (walking
     # forward, their later disparities only grow, far above the VO's cut) and never the creating
     # match itself, which the selection conditions.
-    first, cand, new_id, take, has_right = _select(len(points), obs_frame, obs_point, uv_left, uv_right, has_right,
+    first, cand, new_id, take, has_right = select_observations(len(points), obs_frame, obs_point, uv_left, uv_right, has_right,
                                                    min_disparity_px, max_points)
     P = len(cand)
     if P < 50:

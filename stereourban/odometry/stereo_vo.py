@@ -303,7 +303,7 @@ class StereoVO:
             agree = ok & kf.has_r & (np.abs(uv_r - kf.uv_r).max(axis=1) <= AGREE_PX)
             kf.matches[win] = (np.where(agree[:, None], uv_r, kf.uv_r), kf.has_r)
 
-    def _observations(self, kfs: list[_Keyframe], window: int | None = None):
+    def observations(self, kfs: list[_Keyframe], window: int | None = None):
         """The keyframes' observations as the adjustments take them: the points' ids, and per
         observation its keyframe, point (index into the ids), pixels and rolling-shutter motion.
         ``window``: the right matches of that LK window where a frame has them (the VO's own
@@ -321,7 +321,7 @@ class StereoVO:
         return np.concatenate([g[0] for g in got]), np.concatenate([g[1] for g in got])
 
     def _motion(self, kfs: list[_Keyframe]):
-        """Each observation's rolling-shutter motion (``motion_at``), in ``_observations``' order,
+        """Each observation's rolling-shutter motion (``motion_at``), in ``observations``' order,
         from its frame's twist (what the VO knows so far); None with a global shutter."""
         if self.readout <= 0:
             return None
@@ -332,7 +332,7 @@ class StereoVO:
         kfs = self.keyframes[-self.s.ba_window:]
         if len(kfs) < 2:
             return
-        ids, of, op, ul, ur, hr, motion = self._observations(kfs)
+        ids, of, op, ul, ur, hr, motion = self.observations(kfs)
         poses, X, err = bundle_adjust(self.K, self.B, np.stack([k.T_cw for k in kfs]), self.points[ids], of, op,
                                       ul, ur, hr, motion=motion)
         for k, T in zip(kfs, poses):
@@ -493,7 +493,7 @@ class StereoVO:
 
     def rig_motion(self, frames: list[_Keyframe], readout_share: float = 1.0):
         """Each observation's rolling-shutter motion over ``readout_share`` of the readout, in
-        ``_observations``' order, as the self-calibration takes it: read off the whole trajectory
+        ``observations``' order, as the self-calibration takes it: read off the whole trajectory
         at its row's time (``motion_along``), where the VO had only its frame's twist from the
         two neighbours. None with a global shutter."""
         if self.readout <= 0:
@@ -510,7 +510,7 @@ class StereoVO:
         a refined fit is run again with half the readout, and the scale's change joins its stated
         uncertainty (``add_readout_error``)."""
         frames, poses = self.rig_frames()
-        ids, of, op, ul, ur, hr, _ = self._observations(frames, window=self.s.rig_stereo_window)
+        ids, of, op, ul, ur, hr, _ = self.observations(frames, window=self.s.rig_stereo_window)
         motion = self.rig_motion(frames)
         optional = np.array([k.extra for k in frames])
         cw = self.s.rig_check_window
