@@ -107,7 +107,7 @@ def attribute(walk: str, condition: str) -> dict:
     vo_s = time.perf_counter() - t0
     # the fit's inputs, as StereoVO.self_calibrate builds them (a global shutter: no motion)
     kfs, poses = vo.rig_frames()
-    ids, of, op, ul, ur, hr, _ = vo.observations(kfs, window=vo.s.rig_stereo_window)
+    ids, of, op, ul, ur, hr = vo.observations(kfs, window=vo.s.rig_stereo_window)
     optional = np.array([k.extra for k in kfs])
     settings = rig_settings(ocfg)
     truth = np.radians(selfcal.true_residual_deg(clip_dir, gt))

@@ -169,9 +169,13 @@ class StereoVO:
         else:
             guess = uv - np.stack([self.K[0, 0] * self.B / np.maximum(z, 1e-3), np.zeros(len(uv))], 1)
             uv_r, ok = _lk(left, right, uv, guess=guess, levels=LEVELS_STEREO, win=win, fb_px=fb_px)
+        return uv_r, ok & self._along_row(uv, uv_r, left.shape[1])
+
+    def _along_row(self, uv: np.ndarray, uv_r: np.ndarray, width: int) -> np.ndarray:
+        """Which right matches ``uv_r`` of left pixels ``uv`` a rectified pair allows: on the
+        row (within 0.7 px), over ``min_disparity_px`` and under half the view's ``width``."""
         d = uv[:, 0] - uv_r[:, 0]
-        ok &= (np.abs(uv[:, 1] - uv_r[:, 1]) < 0.7) & (d > self.s.min_disparity_px) & (d < 0.5 * left.shape[1])
-        return uv_r, ok
+        return (np.abs(uv[:, 1] - uv_r[:, 1]) < 0.7) & (d > self.s.min_disparity_px) & (d < 0.5 * width)
 
     def _triangulate(self, uv: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
         """Points in the camera of their rows' time. Both eyes read a row at the same time, so a
@@ -281,7 +285,7 @@ class StereoVO:
             return uv_r, ok
         got, ok_m = _lk(*big, 2.0 * kf.uv_l[m], guess=2.0 * kf.uv_r[m], levels=0, win=2 * win + 1, fb_px=None)
         uv_r[m] = got / 2.0
-        ok[m] = ok_m & (np.abs(kf.uv_l[m, 1] - uv_r[m, 1]) < 0.7) & (kf.uv_l[m, 0] - uv_r[m, 0] > self.s.min_disparity_px)
+        ok[m] = ok_m & self._along_row(kf.uv_l[m], uv_r[m], big[0].shape[1] // 2)
         return uv_r, ok
 
     def _fit_matches(self, kf: _Keyframe, T_cw: np.ndarray, left: np.ndarray, right: np.ndarray) -> None:
@@ -305,14 +309,14 @@ class StereoVO:
 
     def observations(self, kfs: list[_Keyframe], window: int | None = None):
         """The keyframes' observations as the adjustments take them: the points' ids, and per
-        observation its keyframe, point (index into the ids), pixels and rolling-shutter motion.
-        ``window``: the right matches of that LK window where a frame has them (the VO's own
-        elsewhere)."""
+        observation its keyframe, point (index into the ids) and pixels. ``window``: the right
+        matches of that LK window where a frame has them (the VO's own elsewhere). Their
+        rolling-shutter motions: ``_motion`` (the windowed BA), ``rig_motion`` (the fit)."""
         ids = np.unique(np.concatenate([k.ids for k in kfs]))
         of = np.concatenate([np.full(len(k.ids), f) for f, k in enumerate(kfs)])
         op = np.concatenate([np.searchsorted(ids, k.ids) for k in kfs])
         ur, hr = self._right(kfs, window)
-        return ids, of, op, np.concatenate([k.uv_l for k in kfs]), ur, hr, self._motion(kfs)
+        return ids, of, op, np.concatenate([k.uv_l for k in kfs]), ur, hr
 
     @staticmethod
     def _right(kfs: list[_Keyframe], window: int | None) -> tuple[np.ndarray, np.ndarray]:
@@ -332,9 +336,9 @@ class StereoVO:
         kfs = self.keyframes[-self.s.ba_window:]
         if len(kfs) < 2:
             return
-        ids, of, op, ul, ur, hr, motion = self.observations(kfs)
+        ids, of, op, ul, ur, hr = self.observations(kfs)
         poses, X, err = bundle_adjust(self.K, self.B, np.stack([k.T_cw for k in kfs]), self.points[ids], of, op,
-                                      ul, ur, hr, motion=motion)
+                                      ul, ur, hr, motion=self._motion(kfs))
         for k, T in zip(kfs, poses):
             k.T_cw = T
         self.points[ids] = X
@@ -510,7 +514,7 @@ class StereoVO:
         a refined fit is run again with half the readout, and the scale's change joins its stated
         uncertainty (``add_readout_error``)."""
         frames, poses = self.rig_frames()
-        ids, of, op, ul, ur, hr, _ = self.observations(frames, window=self.s.rig_stereo_window)
+        ids, of, op, ul, ur, hr = self.observations(frames, window=self.s.rig_stereo_window)
         motion = self.rig_motion(frames)
         optional = np.array([k.extra for k in frames])
         cw = self.s.rig_check_window
