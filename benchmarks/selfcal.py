@@ -13,6 +13,7 @@ observations). Beds are rendered once into data/bench/selfcal2 (cached)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -76,7 +77,8 @@ def make_beds(conditions=tuple(CONDITIONS)) -> None:
 
 def bench(conditions=tuple(CONDITIONS)) -> dict:
     """Every bed (rendered and rectified when missing) with the self-calibration off and on; with
-    a rolling shutter, the model on as well."""
+    a rolling shutter, the model on as well (the fit re-timed by the whole readout, the default,
+    and re-timing nothing: ``rig_readout_share`` 0)."""
     from stereourban.clips import RectifiedClip
 
     rows = []
@@ -84,10 +86,13 @@ def bench(conditions=tuple(CONDITIONS)) -> dict:
         for walk in walks_of(cond):
             clip_dir, gt = bed(walk, cond)
             frames = [(t, left, right) for _, t, left, right in RectifiedClip(clip_dir).pairs(gray=True)]
-            # the model off, and told the condition's own readout where it has one (the camera's 25 ms)
+            # the model off, and told the condition's own readout where it has one (the camera's 25
+            # ms): the fit re-timed by the whole readout (the default), and re-timing nothing
             for ms in dict.fromkeys([0.0, CONDITIONS[cond].get("rolling_shutter_ms", 0.0)]):
                 for cal in (False, True):
                     rows.append({"walk": walk, "condition": cond, **run_clip(clip_dir, gt, cal, ms, frames)})
+                if ms:
+                    rows.append({"walk": walk, "condition": cond, **run_clip(clip_dir, gt, True, ms, frames, 0.0)})
     return {"beds": dict(BASE, walks={w: {"synth": kw, "misalignment_deg": m} for w, (kw, m) in WALKS.items()},
                          conditions=CONDITIONS), "rows": rows, "summary": summarise(rows)}
 
@@ -105,12 +110,14 @@ def summarise(rows: list[dict]) -> dict:
     the truth, and the share of clips whose stated 2-sigma covers the measured scale error."""
     out = {}
     for cond in dict.fromkeys(r["condition"] for r in rows):
-        for ms in dict.fromkeys(r["model_ms"] for r in rows if r["condition"] == cond):
+        for ms, share in dict.fromkeys((r["model_ms"], r.get("readout_share", 1.0)) for r in rows if r["condition"] == cond):
             for cal in (False, True):
-                sel = [r for r in rows if r["condition"] == cond and r["model_ms"] == ms and r["calibrate"] == cal]
+                sel = [r for r in rows if r["condition"] == cond and r["model_ms"] == ms and r["calibrate"] == cal
+                       and r.get("readout_share", 1.0) == share]
                 if not sel:
                     continue
-                key = f"{cond}{f', model {ms:g} ms' if ms else ''}, self-calibration {'on' if cal else 'off'}"
+                key = (f"{cond}{f', model {ms:g} ms' if ms else ''}{f', the fit re-timed by {share:g}' if share != 1 else ''}, "
+                       f"self-calibration {'on' if cal else 'off'}")
                 scale = [abs(r["scale_pct"]) for r in sel]
                 rec = {"walks": len(sel), "mean_abs_scale_pct": round(float(np.mean(scale)), 3),
                        "max_abs_scale_pct": round(float(max(scale)), 3),
@@ -169,8 +176,10 @@ def true_residual_deg(clip_dir: Path, gt_dir: Path) -> np.ndarray:
     return np.degrees(Rotation.from_matrix(R_fit @ R_true.T).as_rotvec())
 
 
-def run_clip(clip_dir: Path, gt_dir: Path, calibrate: bool, rolling_shutter_ms: float = 0.0, frames=None) -> dict:
-    """The odometry stage's VO and (``calibrate``) its rig self-calibration on one bed clip."""
+def run_clip(clip_dir: Path, gt_dir: Path, calibrate: bool, rolling_shutter_ms: float = 0.0, frames=None,
+             readout_share: float | None = None) -> dict:
+    """The odometry stage's VO and (``calibrate``) its rig self-calibration on one bed clip;
+    ``readout_share``: the fit's ``rig_readout_share`` (None: the stage's default)."""
     from benchmarks.nuisances import track
     from benchmarks.odometry import accuracy_of
     from stereourban.clips import RectifiedClip
@@ -182,10 +191,12 @@ def run_clip(clip_dir: Path, gt_dir: Path, calibrate: bool, rolling_shutter_ms: 
     K, row_time = camera_of(cal)
     frames = frames if frames is not None else [(t, left, right) for _, t, left, right in clip.pairs(gray=True)]
     cfg = OdometryConfig(rolling_shutter_ms=rolling_shutter_ms)
+    if readout_share is not None:
+        cfg = dataclasses.replace(cfg, rig_readout_share=readout_share)
     vo = StereoVO(K, cal["baseline_m"], cfg, row_time=row_time)
     ts, _, lost, vo_s = track(vo, frames)
     row = {"frames": len(ts), "of": len(frames), "lost": lost, "vo_fps": round(len(ts) / vo_s, 1),
-           "model_ms": rolling_shutter_ms, "calibrate": calibrate}
+           "model_ms": rolling_shutter_ms, "readout_share": cfg.rig_readout_share, "calibrate": calibrate}
     if calibrate:
         fit = vo.self_calibrate(**rig_settings(cfg))
         rec = fit.record()

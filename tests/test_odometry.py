@@ -1,6 +1,8 @@
 """Stereo odometry against the renderer's ground truth: metric scale from the baseline, TUM
 conventions, and honest segment ends at black or frozen spans."""
 
+import copy
+import dataclasses
 import shutil
 
 import av
@@ -421,6 +423,8 @@ def test_exact_rolling_shutter_observations_give_back_the_lens_yaw_and_the_scale
         k.uv_l, k.tau = uv, 0.030 * row_time(uv)
         k.uv_r = np.where(k.has_r[:, None], project((Xc - [0.063, 0.0, 0.0]) @ turn.T), 0.0)
         k.matches[9] = (k.uv_r, k.has_r)  # the fit's own right matches, exact as well
+    plain = copy.deepcopy(vo)  # (the fit below moves the VO's poses)
+    plain.s = dataclasses.replace(vo.s, rig_readout_share=0.0)
     fit = vo.self_calibrate(**rig_settings(OdometryConfig()))
     assert fit.status == "refined", fit.why
     assert fit.record()["yaw_deg"] == pytest.approx(0.003, abs=2e-5)
@@ -429,6 +433,15 @@ def test_exact_rolling_shutter_observations_give_back_the_lens_yaw_and_the_scale
     # half the readout moves the scale (the rolling shutter's own error is not in the covariance;
     # measured 0.68 %)
     assert abs(fit.readout_scale_pct) > 0.2 and fit.scale_sigma_pct == pytest.approx(abs(fit.readout_scale_pct), rel=1e-3)
+    # re-timing nothing (rig_readout_share 0) costs the yaw and the scale, on exact observations of
+    # this fast turn, what the readout does to them, and the uncertainty the clip then states (half
+    # the readout's move) holds it: measured -0.0029 degrees against a sigma of 0.0016, and 1.26 %
+    # of scale against 0.64
+    plain = plain.self_calibrate(**rig_settings(OdometryConfig()))
+    yaw_err = plain.record()["yaw_deg"] - 0.003
+    assert plain.status == "refined" and 1e-3 < abs(yaw_err) < 2 * plain.sigma_deg[1], (yaw_err, plain.sigma_deg)
+    assert 0.5 < abs(plain.scale_change_pct) < 2 * plain.scale_sigma_pct, (plain.scale_change_pct, plain.scale_sigma_pct)
+    assert plain.scale_sigma_pct >= abs(plain.readout_scale_pct) > 0.3
 
 
 def test_exposure_steps_are_tracked_through_and_a_blurred_frame_is_skipped_with_the_reason(rolling_walk, tmp_path):

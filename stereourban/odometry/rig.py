@@ -58,7 +58,7 @@ class RigFit:
     reproj_px: float
     seconds: float = 0.0
     frames_used: np.ndarray | None = None  # (F,) bool: the frames in the fit (an optional one may be left out)
-    readout_scale_pct: float = 0.0  # the scale's change with half the readout in the model (add_readout_error)
+    readout_scale_pct: float = 0.0  # the scale's change with the readout's share moved by half (add_readout_error)
     cluster_ratio: float = 1.0  # the scale sigma clustered by point over the textbook one (at least 1)
     # the scale's change (%) and the rotation's (rad) with the cross-check window's stereo matches
     # in place of the fit's (one linear step; ``check``): in the stated uncertainty
@@ -71,9 +71,9 @@ class RigFit:
 
     def add_readout_error(self, half: "RigFit") -> None:
         """Fold the rolling-shutter model's own error into the stated uncertainty: how far the scale
-        and the yaw move when the model is given half the readout (``half``: the same fit so).
-        The covariance holds the pixels' noise only, and with the model the fit overshoots (on the
-        benchmark's beds it matches the truth at about 0.6 of the true readout)."""
+        and the yaw move when the fit's observations are re-timed by half the readout more or less
+        (``half``: the same fit so). The covariance holds the pixels' noise only, and on the
+        benchmark's beds the fit re-timed by the whole readout comes out low (``rig_readout_share``)."""
         self.seconds += half.seconds
         if self.status != "refined" or half.status != "refined":
             return

@@ -86,6 +86,16 @@ class VOSettings:
     # the sensor's readout (top row to bottom row), ms; 0 = a global shutter. Each feature is then
     # seen at its row's time through the frame's motion (first order) in the pose and the BA
     rolling_shutter_ms: float = setting(0.0, at_least=0, at_most=100)
+    # the share of that readout by which the rig's self-calibration moves each observation to its
+    # row's time (the VO's own pose and BA always take all of it; 0: the fit starts from the VO's
+    # rolling-shutter poses and points and re-times nothing). On exact observations the whole
+    # readout is right. On the benchmark's measured ones the yaw comes out +0.0005 to +0.0024
+    # degrees off with it (the scale low) on nearly every rolling-shutter walk, and the share that
+    # zeroes the yaw scatters from 0 to above 1 by walk (benchmarks/README.md, "The fit's readout
+    # share"): 0 never did worse than no model on the camera beds but left the direct views'
+    # 30 ms readout 0.9-1.2 % of scale off, where 1 is within 0.22 %. Either way the stated
+    # uncertainty holds how far half the readout moves the fit
+    rig_readout_share: float = setting(1.0, at_least=0, at_most=1)
     # a left view whose sharpness (variance of the Laplacian) falls below this share of the recent
     # frames' median is too blurred to track: skipped, with the reason in the quality CSV (0: never)
     blur_reject_ratio: float = setting(0.35, at_least=0, at_most=0.95)
@@ -510,20 +520,23 @@ class StereoVO:
         between them it observes (``rig_observe_s``; odometry/rig.py), with its own stereo matches
         (``rig_stereo_window``). When refined, the keyframes and points take the refined values, so
         do the observed frames (relative to their keyframes), and the other frames keep their place
-        relative to theirs, their motion scaled as the centres were. With a rolling-shutter model,
-        a refined fit is run again with half the readout, and the scale's change joins its stated
-        uncertainty (``add_readout_error``)."""
+        relative to theirs, their motion scaled as the centres were. The observations are moved by
+        ``rig_readout_share`` of the readout (all of it by default); with a rolling-shutter model a
+        refined fit is run again with that share moved by half, and the scale's change joins its
+        stated uncertainty (``add_readout_error``)."""
         frames, poses = self.rig_frames()
         ids, of, op, ul, ur, hr = self.observations(frames, window=self.s.rig_stereo_window)
-        motion = self.rig_motion(frames)
+        share = self.s.rig_readout_share
+        motion = self.rig_motion(frames, share) if share > 0 else None
         optional = np.array([k.extra for k in frames])
         cw = self.s.rig_check_window
         check = self._right(frames, cw) if cw and cw != self.s.rig_stereo_window else None
         fit = self_calibrate(self.K, self.B, poses, self.points[ids], of, op, ul, ur, hr, motion=motion,
                              optional=optional, check=check, **settings)
-        if fit.status == "refined" and motion is not None:  # what the readout's model leaves unsure
+        if fit.status == "refined" and self.readout > 0:  # what the readout's model leaves unsure
+            probe = share - 0.5 if share >= 0.5 else share + 0.5
             fit.add_readout_error(self_calibrate(self.K, self.B, poses, self.points[ids], of, op, ul, ur, hr,
-                                                 motion=self.rig_motion(frames, 0.5), optional=optional,
+                                                 motion=self.rig_motion(frames, probe), optional=optional,
                                                  **settings))
         if fit.status == "refined":
             for k, T in zip(frames, fit.poses_cw):
