@@ -93,7 +93,7 @@ class VOSettings:
     # degrees off with it (the scale low) on nearly every rolling-shutter walk, and the share that
     # zeroes the yaw scatters from 0 to above 1 by walk (benchmarks/README.md, "The fit's readout
     # share"): 0 never did worse than no model on the camera beds but left the direct views'
-    # 30 ms readout 0.9-1.2 % of scale off, where 1 is within 0.22 %. Either way the stated
+    # 30 ms readout 0.9-1.2 % of scale off, where 1 is within 0.23 %. Either way the stated
     # uncertainty holds how far half the readout moves the fit
     rig_readout_share: float = setting(1.0, at_least=0, at_most=1)
     # a left view whose sharpness (variance of the Laplacian) falls below this share of the recent
