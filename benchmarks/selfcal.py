@@ -108,16 +108,19 @@ def coverage(fits: list[tuple[str, float, float | None]]) -> tuple[int, int, int
 def summarise(rows: list[dict]) -> dict:
     """Per condition, model and calibration: mean / worst |scale| and ATE, the yaw's error against
     the truth, and the share of clips whose stated 2-sigma covers the measured scale error."""
+    from stereourban.stages.odometry import OdometryConfig
+
+    default_share = OdometryConfig().rig_readout_share  # only another share is named in the key
     out = {}
     for cond in dict.fromkeys(r["condition"] for r in rows):
-        for ms, share in dict.fromkeys((r["model_ms"], r.get("readout_share", 1.0)) for r in rows if r["condition"] == cond):
+        for ms, share in dict.fromkeys((r["model_ms"], r["readout_share"]) for r in rows if r["condition"] == cond):
             for cal in (False, True):
                 sel = [r for r in rows if r["condition"] == cond and r["model_ms"] == ms and r["calibrate"] == cal
-                       and r.get("readout_share", 1.0) == share]
+                       and r["readout_share"] == share]
                 if not sel:
                     continue
-                key = (f"{cond}{f', model {ms:g} ms' if ms else ''}{f', the fit re-timed by {share:g}' if share != 1 else ''}, "
-                       f"self-calibration {'on' if cal else 'off'}")
+                retimed = f", the fit re-timed by {share:g}" if ms and share != default_share else ""
+                key = f"{cond}{f', model {ms:g} ms' if ms else ''}{retimed}, self-calibration {'on' if cal else 'off'}"
                 scale = [abs(r["scale_pct"]) for r in sel]
                 rec = {"walks": len(sel), "mean_abs_scale_pct": round(float(np.mean(scale)), 3),
                        "max_abs_scale_pct": round(float(max(scale)), 3),

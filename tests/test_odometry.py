@@ -423,8 +423,8 @@ def test_exact_rolling_shutter_observations_give_back_the_lens_yaw_and_the_scale
         k.uv_l, k.tau = uv, 0.030 * row_time(uv)
         k.uv_r = np.where(k.has_r[:, None], project((Xc - [0.063, 0.0, 0.0]) @ turn.T), 0.0)
         k.matches[9] = (k.uv_r, k.has_r)  # the fit's own right matches, exact as well
-    plain = copy.deepcopy(vo)  # (the fit below moves the VO's poses)
-    plain.s = dataclasses.replace(vo.s, rig_readout_share=0.0)
+    plain_vo = copy.deepcopy(vo)  # (the fit below moves the VO's poses)
+    plain_vo.s = dataclasses.replace(vo.s, rig_readout_share=0.0)
     fit = vo.self_calibrate(**rig_settings(OdometryConfig()))
     assert fit.status == "refined", fit.why
     assert fit.record()["yaw_deg"] == pytest.approx(0.003, abs=2e-5)
@@ -437,7 +437,7 @@ def test_exact_rolling_shutter_observations_give_back_the_lens_yaw_and_the_scale
     # this fast turn, what the readout does to them, and the uncertainty the clip then states (half
     # the readout's move) holds it: measured -0.0029 degrees against a sigma of 0.0016, and 1.26 %
     # of scale against 0.64
-    plain = plain.self_calibrate(**rig_settings(OdometryConfig()))
+    plain = plain_vo.self_calibrate(**rig_settings(OdometryConfig()))
     yaw_err = plain.record()["yaw_deg"] - 0.003
     assert plain.status == "refined" and 1e-3 < abs(yaw_err) < 2 * plain.sigma_deg[1], (yaw_err, plain.sigma_deg)
     assert 0.5 < abs(plain.scale_change_pct) < 2 * plain.scale_sigma_pct, (plain.scale_change_pct, plain.scale_sigma_pct)
